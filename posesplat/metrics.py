@@ -1,0 +1,284 @@
+"""Sim(3)-aligned pose errors, intrinsics errors, PSNR, synthetic perturbations, reprojection error.
+
+Definitions (used by the report and the benchmarks):
+
+- Scene size: the MEDIAN distance of the reference camera centres to their centroid
+  (:func:`scene_scale`); ``perturb`` uses the same quantity of the model it perturbs.
+- Alignment: a similarity ``x_ref = s R x_pred + t`` fitted to the camera centres of the images
+  both models share (matched by name), least squares (Umeyama; pycolmap's ``estimate_sim3d``).
+- Rotation error: the angle of ``R_ref (R_pred R^T)^T`` in degrees (the predicted world-to-camera
+  rotation carried into the reference frame).
+- Translation error: ``|s R c_pred + t - c_ref| / scene size`` (camera centres, dimensionless).
+- Focal error: ``100 * max(|fx/fx_ref - 1|, |fy/fy_ref - 1|)`` percent.
+- Principal-point error: ``|(cx, cy) - (cx_ref, cy_ref)|`` in pixels of the reference camera's
+  image (a predicted camera of another size is first scaled to the reference size).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+import pycolmap
+import torch
+
+from .cameras import rotation_angle_deg
+from .scene import all_observations, image_pose, pinhole_intrinsics, set_image_pose, set_pinhole_intrinsics
+
+__all__ = [
+    "Sim3",
+    "align_sim3",
+    "umeyama",
+    "scene_scale",
+    "camera_centers",
+    "pose_errors",
+    "psnr",
+    "perturb",
+    "reprojection_errors",
+    "mean_reprojection_error",
+]
+
+
+@dataclass
+class Sim3:
+    """``x_tgt = scale * rotation @ x_src + translation``."""
+
+    scale: float
+    rotation: np.ndarray  # [3,3]
+    translation: np.ndarray  # [3]
+
+    def apply(self, points) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64)
+        return self.scale * p @ self.rotation.T + self.translation
+
+    def matrix(self) -> np.ndarray:
+        m = np.eye(4)
+        m[:3, :3] = self.scale * self.rotation
+        m[:3, 3] = self.translation
+        return m
+
+    def todict(self) -> dict:
+        return {"scale": float(self.scale), "rotation": self.rotation.tolist(), "translation": self.translation.tolist()}
+
+
+def umeyama(src, tgt) -> Sim3:
+    """Least-squares similarity tgt ~ s R src + t (Umeyama 1991), numpy."""
+    src = np.asarray(src, dtype=np.float64)
+    tgt = np.asarray(tgt, dtype=np.float64)
+    if src.shape != tgt.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
+        raise ValueError("umeyama needs two [M,3] arrays, M >= 3")
+    mu_s, mu_t = src.mean(0), tgt.mean(0)
+    xs, xt = src - mu_s, tgt - mu_t
+    var_s = (xs**2).sum() / len(src)
+    if var_s <= 0:
+        raise ValueError("umeyama: the source points all coincide")
+    cov = xt.T @ xs / len(src)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / var_s)
+    t = mu_t - s * R @ mu_s
+    return Sim3(s, R, t)
+
+
+def align_sim3(pred_centers, ref_centers) -> Sim3:
+    """Similarity that maps ``pred_centers`` [M,3] onto ``ref_centers`` [M,3] (least squares).
+
+    Uses pycolmap's ``estimate_sim3d`` (Umeyama) and falls back to :func:`umeyama` if pycolmap
+    finds none; the two agree (tests/test_metrics.py).
+    """
+    src = np.ascontiguousarray(pred_centers, dtype=np.float64)
+    tgt = np.ascontiguousarray(ref_centers, dtype=np.float64)
+    if src.shape != tgt.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
+        raise ValueError("align_sim3 needs two [M,3] arrays of matching camera centres, M >= 3")
+    sim = pycolmap.estimate_sim3d(src, tgt)
+    if sim is None:
+        return umeyama(src, tgt)
+    return Sim3(float(sim.scale), np.array(sim.rotation.matrix(), dtype=np.float64), np.array(sim.translation, dtype=np.float64).reshape(3))
+
+
+def scene_scale(centers) -> float:
+    """Median distance of camera centres [M,3] to their centroid."""
+    c = np.asarray(centers, dtype=np.float64)
+    return float(np.median(np.linalg.norm(c - c.mean(0), axis=1)))
+
+
+def camera_centers(rec: pycolmap.Reconstruction, image_ids=None) -> np.ndarray:
+    ids = sorted(rec.reg_image_ids()) if image_ids is None else list(image_ids)
+    return np.array([rec.image(i).projection_center() for i in ids], dtype=np.float64).reshape(-1, 3)
+
+
+def _stats(values, thresholds: Mapping[str, float] | None = None) -> dict:
+    v = np.asarray(values, dtype=np.float64)
+    out = {"mean": float(v.mean()), "median": float(np.median(v)), "max": float(v.max())}
+    for name, th in (thresholds or {}).items():
+        out[name] = float((v < th).mean())
+    return out
+
+
+def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> dict:
+    """Errors of ``pred``'s cameras against ``ref``'s after a Sim(3) alignment (module docstring).
+
+    Images are matched by name (registered images only; at least 3 needed). Returns a
+    JSON-serialisable dict: ``num_images``, ``scene_size``, ``sim3``, ``unmatched`` (names in one
+    model only), ``per_image`` (name -> rotation_deg, translation_rel, focal_pct, pp_px),
+    and aggregates ``rotation_deg`` (mean, median, max, frac_below_0.1deg, frac_below_1deg),
+    ``translation_rel``, ``focal_pct``, ``pp_px`` (mean, median, max).
+    """
+    pred_by_name = {pred.image(i).name: i for i in pred.reg_image_ids()}
+    ref_by_name = {ref.image(i).name: i for i in ref.reg_image_ids()}
+    names = sorted(set(pred_by_name) & set(ref_by_name))
+    if len(names) < 3:
+        raise ValueError(f"pose_errors: only {len(names)} images in common (by name); need at least 3")
+    pid = [pred_by_name[n] for n in names]
+    rid = [ref_by_name[n] for n in names]
+    cp, cr = camera_centers(pred, pid), camera_centers(ref, rid)
+    sim = align_sim3(cp, cr)
+    size = scene_scale(cr)
+    aligned = sim.apply(cp)
+    per_image = {}
+    rot, trans, foc, pp = [], [], [], []
+    for k, name in enumerate(names):
+        Rp = pred.image(pid[k]).cam_from_world().rotation.matrix()
+        Rr = ref.image(rid[k]).cam_from_world().rotation.matrix()
+        r_err = float(rotation_angle_deg(Rr @ (Rp @ sim.rotation.T).T))
+        t_err = float(np.linalg.norm(aligned[k] - cr[k]) / size)
+        cam_p, cam_r = pred.image(pid[k]).camera, ref.image(rid[k]).camera
+        Kp = np.array(pinhole_intrinsics(cam_p))
+        Kr = np.array(pinhole_intrinsics(cam_r))
+        if (cam_p.width, cam_p.height) != (cam_r.width, cam_r.height):
+            sx, sy = cam_r.width / cam_p.width, cam_r.height / cam_p.height
+            Kp = Kp * np.array([sx, sy, sx, sy])
+        f_err = float(100 * max(abs(Kp[0] / Kr[0] - 1), abs(Kp[1] / Kr[1] - 1)))
+        p_err = float(math.hypot(Kp[2] - Kr[2], Kp[3] - Kr[3]))
+        per_image[name] = {"rotation_deg": r_err, "translation_rel": t_err, "focal_pct": f_err, "pp_px": p_err}
+        rot.append(r_err)
+        trans.append(t_err)
+        foc.append(f_err)
+        pp.append(p_err)
+    return {
+        "num_images": len(names),
+        "scene_size": size,
+        "sim3": sim.todict(),
+        "unmatched": sorted(set(pred_by_name) ^ set(ref_by_name)),
+        "rotation_deg": _stats(rot, {"frac_below_0.1deg": 0.1, "frac_below_1deg": 1.0}),
+        "translation_rel": _stats(trans),
+        "focal_pct": _stats(foc),
+        "pp_px": _stats(pp),
+        "per_image": per_image,
+    }
+
+
+def psnr(a, b, max_val: float = 1.0, mask=None) -> float:
+    """PSNR in dB of two images (torch or numpy, same shape). ``mask`` (broadcastable to the
+    images, e.g. [H,W,1]) weights the pixels. Returns inf for identical images."""
+    a = torch.as_tensor(a, dtype=torch.float64)
+    b = torch.as_tensor(b, dtype=torch.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"psnr: shapes differ {tuple(a.shape)} vs {tuple(b.shape)}")
+    d2 = (a - b) ** 2
+    if mask is None:
+        mse = float(d2.mean())
+    else:
+        m = torch.as_tensor(mask, dtype=torch.float64).expand_as(d2)
+        mse = float((d2 * m).sum() / m.sum().clamp_min(1e-12))
+    if mse == 0:
+        return float("inf")
+    return 10.0 * math.log10(max_val**2 / mse)
+
+
+def _random_rotation(rng: np.random.Generator, sigma_deg: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = math.radians(rng.normal(0.0, sigma_deg)) if sigma_deg > 0 else 0.0
+    return pycolmap.Rotation3d(axis * angle).matrix()
+
+
+def perturb(reconstruction: pycolmap.Reconstruction, rot_deg: float = 0.0, trans: float = 0.0,
+            focal: float = 0.0, pp: float = 0.0, seed: int = 0) -> pycolmap.Reconstruction:
+    """A perturbed copy of a reconstruction (the input is untouched), deterministic for ``seed``.
+
+    Per image (in image id order): the world-to-camera rotation is multiplied on the left by a
+    rotation of random axis and angle ~ N(0, rot_deg) degrees, about the camera centre; the centre
+    moves by N(0, (trans * r)^2) per axis, r = :func:`scene_scale` of the model's camera centres.
+    Per camera (in camera id order): fx, fy are multiplied by (1 + focal) (a fixed factor, e.g.
+    0.03 for +3%), and (cx, cy) moves by ``pp`` pixels in a random direction. Points3D are kept.
+    """
+    rng = np.random.default_rng(seed)
+    rec = pycolmap.Reconstruction(reconstruction)
+    ids = sorted(rec.reg_image_ids())
+    r = scene_scale(camera_centers(rec, ids)) if ids else 0.0
+    for iid in ids:
+        T = image_pose(rec, iid)
+        R, c = T[:3, :3], rec.image(iid).projection_center()
+        Rn = _random_rotation(rng, rot_deg) @ R
+        cn = c + rng.normal(0.0, trans * r, size=3) if trans > 0 else c
+        Tn = np.eye(4)
+        Tn[:3, :3] = Rn
+        Tn[:3, 3] = -Rn @ cn
+        set_image_pose(rec, iid, Tn)
+    for cid in sorted(rec.cameras):
+        cam = rec.camera(cid)
+        fx, fy, cx, cy = pinhole_intrinsics(cam)
+        phi = rng.uniform(0.0, 2 * math.pi)
+        set_pinhole_intrinsics(cam, fx * (1 + focal), fy * (1 + focal), cx + pp * math.cos(phi), cy + pp * math.sin(phi))
+    return rec
+
+
+def reprojection_errors(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | None = None,
+                        intrinsics: Mapping[int, object] | None = None) -> dict:
+    """Reprojection error of the model's own 3D points (tracks) under given cameras.
+
+    ``viewmats`` (image id -> T_cw) and ``intrinsics`` (camera id -> full-resolution
+    (fx, fy, cx, cy), written into the camera's own model, distortion kept) override the model's;
+    by default the model's own cameras are used. Each observation is projected with the full camera
+    model and compared with its stored keypoint. Returns ``{"mean", "median", "max",
+    "mean_per_point", "num_observations", "num_behind"}`` in pixels: ``mean`` is over observations,
+    ``mean_per_point`` averages each point's mean track error (COLMAP's
+    ``compute_mean_reprojection_error`` definition). Observations behind the camera are counted in
+    ``num_behind`` and left out.
+    """
+    viewmats = {int(k): v for k, v in (viewmats or {}).items()}
+    if intrinsics:
+        cams = {cid: _camera_copy(rec.camera(cid)) for cid in rec.cameras}
+        for cid, K in intrinsics.items():
+            K = K.detach().cpu().double().numpy() if isinstance(K, torch.Tensor) else np.asarray(K, dtype=np.float64)
+            set_pinhole_intrinsics(cams[int(cid)], *K.reshape(4))
+    else:
+        cams = {cid: rec.camera(cid) for cid in rec.cameras}
+    errs, pids, behind = [], [], 0
+    for iid, (xyz, uv, pid) in all_observations(rec).items():
+        if len(xyz) == 0:
+            continue
+        T = viewmats.get(iid)
+        T = image_pose(rec, iid) if T is None else (T.detach().cpu().double().numpy() if isinstance(T, torch.Tensor) else np.asarray(T, dtype=np.float64))
+        pc = xyz @ T[:3, :3].T + T[:3, 3]
+        front = pc[:, 2] > 1e-12
+        behind += int((~front).sum())
+        proj = cams[rec.image(iid).camera_id].img_from_cam(np.ascontiguousarray(pc[front]), check_cheirality=False)
+        errs.append(np.linalg.norm(proj - uv[front], axis=1))
+        pids.append(pid[front])
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    if len(e) == 0:
+        nan = float("nan")
+        return {"mean": nan, "median": nan, "max": nan, "mean_per_point": nan, "num_observations": 0,
+                "num_behind": behind}
+    _, inv, counts = np.unique(np.concatenate(pids), return_inverse=True, return_counts=True)
+    per_point = np.bincount(inv, weights=e) / counts
+    return {"mean": float(e.mean()), "median": float(np.median(e)), "max": float(e.max()),
+            "mean_per_point": float(per_point.mean()), "num_observations": int(len(e)), "num_behind": behind}
+
+
+def _camera_copy(cam: pycolmap.Camera) -> pycolmap.Camera:
+    new = pycolmap.Camera.create_from_model_name(cam.camera_id, cam.model_name, 1.0, cam.width, cam.height)
+    new.params = np.array(cam.params, dtype=np.float64)
+    return new
+
+
+def mean_reprojection_error(rec: pycolmap.Reconstruction, viewmats=None, intrinsics=None) -> float:
+    """Mean of :func:`reprojection_errors` (pixels)."""
+    return reprojection_errors(rec, viewmats, intrinsics)["mean"]
