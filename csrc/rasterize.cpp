@@ -21,15 +21,11 @@ constexpr int kGradTerms = 9;        // d mean2d (2), d conic (3), d opacity, d 
 inline float comp_exp(float x) {
   x = std::min(std::max(x, -87.0f), 80.0f);
   const float n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;  // round to nearest
-  const float r = (x - n * 0.693359375f) + n * 2.12194440e-4f;
-  float p = 1.0f / 5040;
-  p = p * r + 1.0f / 720;
-  p = p * r + 1.0f / 120;
-  p = p * r + 1.0f / 24;
-  p = p * r + 1.0f / 6;
-  p = p * r + 0.5f;
-  p = p * r + 1.0f;
-  p = p * r + 1.0f;
+  const float r = (x - n * 0.693359375f) + n * 2.12194440e-4f;            // |r| <= 0.35
+  // Taylor to r^6 (error < 2e-7 relative) in Estrin form: short dependency chains
+  const float r2 = r * r, r4 = r2 * r2;
+  const float p = (1.0f + r) + r2 * (0.5f + r * (1.0f / 6)) +
+                  r4 * ((1.0f / 24 + r * (1.0f / 120)) + r2 * (1.0f / 720));
   const int32_t bits = (int32_t(n) + 127) << 23;
   float s;
   std::memcpy(&s, &bits, sizeof s);
@@ -39,7 +35,8 @@ inline double comp_exp(double x) { return std::exp(x); }
 
 template <typename T>
 struct Splat {
-  T mx, my, A, B, C, o, q, ey, col[3];
+  T mx, my, A, B, C, o, ey, col[3];
+  float row_c, row_k1, row_k2;  // span on row dy: centre mx + row_c dy, half sqrt(k1 - k2 dy^2)
 };
 
 template <typename T>
@@ -54,8 +51,13 @@ std::vector<Splat<T>> pack(const RasterInputs<T>& in) {
       p.B = in.conics[3 * i + 1];
       p.C = in.conics[3 * i + 2];
       p.o = in.opacities[i];
-      p.q = p.o > 0 ? T(2) * std::log(T(255) * p.o) : T(0);
       p.ey = in.extents[2 * i + 1];
+      // A dx^2 + 2 B dy dx + C dy^2 <= q  <=>  |dx + B dy / A| <= sqrt(q / A - (AC - B^2) dy^2 / A^2)
+      const double q = p.o > 0 ? 2 * std::log(255.0 * double(p.o)) : 0.0;
+      const double A = p.A, B = p.B, C = p.C;
+      p.row_c = float(B / A);
+      p.row_k1 = float(q / A);
+      p.row_k2 = float((A * C - B * B) / (A * A));
       for (int c = 0; c < 3; ++c) p.col[c] = in.colors[3 * i + c];
     }
   });
@@ -79,19 +81,19 @@ struct Span {
 // (one pixel of slack each side for rounding; the per-pixel alpha test is what decides).
 template <typename T>
 inline int footprint_rows(const Splat<T>& s, const TileBox& box, Span* rows) {
-  const int ya = std::max(box.y0, int(std::ceil(double(s.my - s.ey) - 0.5)) - 1);
-  const int yb = std::min(box.y1 - 1, int(std::floor(double(s.my + s.ey) - 0.5)) + 1);
-  const double A = s.A, B = s.B, C = s.C, q = s.q;
+  const int ya = std::max(box.y0, int(std::ceil(float(s.my - s.ey) - 0.5f)) - 1);
+  const int yb = std::min(box.y1 - 1, int(std::floor(float(s.my + s.ey) - 0.5f)) + 1);
+  const float mx = float(s.mx), my = float(s.my);
+  const float slack = 1e-3f * s.row_k1 + 1e-6f;  // float rounding of the bound; one pixel more below
   int n = 0;
   for (int y = ya; y <= yb; ++y) {
-    const double dy = double(s.my) - (y + 0.5);
-    // x-interval where A dx^2 + 2 B dy dx + C dy^2 <= q, dx = mx - px
-    const double disc = B * B * dy * dy - A * (C * dy * dy - q);
-    if (disc < -1e-3 * A * q - 1e-9) continue;
-    const double sq = std::sqrt(std::max(disc, 0.0));
-    const double px_lo = double(s.mx) - (-B * dy + sq) / A, px_hi = double(s.mx) - (-B * dy - sq) / A;
-    const int xa = std::max(box.x0, int(std::ceil(px_lo - 0.5)) - 1);
-    const int xb = std::min(box.x1 - 1, int(std::floor(px_hi - 0.5)) + 1);
+    const float dy = my - (float(y) + 0.5f);
+    const float h2 = s.row_k1 - s.row_k2 * dy * dy;
+    if (h2 < -slack) continue;
+    const float half = std::sqrt(std::max(h2, 0.0f));
+    const float centre = mx + s.row_c * dy;  // pixel centres px with |mx - px + (B/A) dy| <= half
+    const int xa = std::max(box.x0, int(std::ceil(centre - half - 0.5f)) - 1);
+    const int xb = std::min(box.x1 - 1, int(std::floor(centre + half - 0.5f)) + 1);
     if (xa > xb) continue;
     rows[n++] = {y, (xa - box.x0) / kLanes, (xb - box.x0) / kLanes};
   }
@@ -116,14 +118,15 @@ inline T power_at(T A, T bdy, T cdy, T dx) {
   return T(-0.5) * A * dx * dx - bdy * dx + cdy;
 }
 
-// Forward over one 8-pixel chunk. Returns the pixels that stopped; adds blended pairs.
+// Forward over one 8-pixel chunk; per-lane counts of stopped and blended pixels are added to
+// lane arrays (summed once per Gaussian, not per chunk).
 template <typename T>
-inline int forward_chunk(T* __restrict Tt, T* __restrict Cr, T* __restrict Cg, T* __restrict Cb,
-                         T* __restrict dn, const T mx, const T px0, const T A, const T bdy,
-                         const T cdy, const T o, const T cr, const T cg, const T cb, int& blends) {
+inline void forward_chunk(T* __restrict Tt, T* __restrict Cr, T* __restrict Cg, T* __restrict Cb,
+                          T* __restrict dn, const T mx, const T px0, const T A, const T bdy,
+                          const T cdy, const T o, const T cr, const T cg, const T cb,
+                          T* __restrict stops, T* __restrict blends) {
   const T amin = T(kAlphaMin), amax = T(kAlphaMax), tstop = T(kTStop);
-  int stops = 0, nb = 0;
-#pragma omp simd simdlen(8) reduction(+ : stops, nb)
+#pragma omp simd simdlen(8)
   for (int l = 0; l < kLanes; ++l) {
     const T dx = mx - (px0 + T(l));
     const T al = std::min(amax, o * comp_exp(power_at(A, bdy, cdy, dx)));
@@ -138,11 +141,9 @@ inline int forward_chunk(T* __restrict Tt, T* __restrict Cr, T* __restrict Cg, T
     Cb[l] += w * cb;
     Tt[l] = blend ? nt : tp;
     dn[l] = stop ? T(1) : dn[l];
-    stops += stop;
-    nb += blend;
+    stops[l] += stop ? T(1) : T(0);
+    blends[l] += blend ? T(1) : T(0);
   }
-  blends += nb;
-  return stops;
 }
 
 // Per-pixel state of the backward's replay of the forward, and the pixel's constants.
@@ -153,9 +154,9 @@ struct BackTile {
 
 // Backward over one 8-pixel chunk at offset p0 of the tile; adds lane gradients to ga.
 template <typename T>
-inline int backward_chunk(BackTile<T>& bt, const int p0, const T mx, const T px0, const T A,
-                          const T B, const T C, const T dy, const T bdy, const T cdy, const T o,
-                          const T* col, T (*__restrict ga)[kLanes]) {
+inline void backward_chunk(BackTile<T>& bt, const int p0, const T mx, const T px0, const T A,
+                           const T B, const T C, const T dy, const T bdy, const T cdy, const T o,
+                           const T* col, T (*__restrict ga)[kLanes], T* __restrict stops) {
   const T amin = T(kAlphaMin), amax = T(kAlphaMax), tstop = T(kTStop);
   T* __restrict Tt = bt.Tt + p0;
   T* __restrict dn = bt.dn + p0;
@@ -171,8 +172,7 @@ inline int backward_chunk(BackTile<T>& bt, const int p0, const T mx, const T px0
   const T* __restrict gT = bt.gT + p0;
   const T* __restrict Tf = bt.Tf + p0;
   const T c0 = col[0], c1 = col[1], c2 = col[2];
-  int stops = 0;
-#pragma omp simd simdlen(8) reduction(+ : stops)
+#pragma omp simd simdlen(8)
   for (int l = 0; l < kLanes; ++l) {
     const T dx = mx - (px0 + T(l));
     const T e = comp_exp(power_at(A, bdy, cdy, dx));
@@ -206,9 +206,8 @@ inline int backward_chunk(BackTile<T>& bt, const int p0, const T mx, const T px0
     ga[8][l] += gi2[l] * w;
     Tt[l] = blend ? nt : tp;
     dn[l] = stop ? T(1) : dn[l];
-    stops += stop;
+    stops[l] += stop ? T(1) : T(0);
   }
-  return stops;
 }
 
 }  // namespace
@@ -234,9 +233,11 @@ void rasterize_forward(const RasterInputs<T>& in, const Binning& bin, T* image, 
         dn[p] = inside ? T(0) : T(1);  // pixels off the image start done
         n_done += !inside;
       }
+      const int n_off = n_done;
       int64_t n_eval = 0;
-      int n_blend = 0;
+      alignas(64) T lane_stops[kLanes] = {0}, lane_blends[kLanes] = {0};  // exact counts (< 2^24)
       for (int32_t k = bin.tile_offsets[t]; k < bin.tile_offsets[t + 1] && n_done < kPix; ++k) {
+        if (k + 8 < bin.tile_offsets[t + 1]) __builtin_prefetch(&splats[bin.gauss_ids[k + 8]]);
         const Splat<T>& s = splats[bin.gauss_ids[k]];
         const int nrows = footprint_rows(s, box, rows);
         for (int r = 0; r < nrows; ++r) {
@@ -244,13 +245,17 @@ void rasterize_forward(const RasterInputs<T>& in, const Binning& bin, T* image, 
           for (int c = rows[r].c0; c <= rows[r].c1; ++c) {
             const int p0 = (rows[r].y - box.y0) * kTile + c * kLanes;
             const T px0 = T(box.x0 + c * kLanes) + T(0.5);
-            n_done += forward_chunk(Tt + p0, Cr + p0, Cg + p0, Cb + p0, dn + p0, s.mx, px0, s.A,
-                                    rc.bdy, rc.cdy, s.o, s.col[0], s.col[1], s.col[2], n_blend);
+            forward_chunk(Tt + p0, Cr + p0, Cg + p0, Cb + p0, dn + p0, s.mx, px0, s.A, rc.bdy,
+                          rc.cdy, s.o, s.col[0], s.col[1], s.col[2], lane_stops, lane_blends);
             n_eval += kLanes;
           }
         }
+        n_done = n_off;
+        for (int l = 0; l < kLanes; ++l) n_done += int(lane_stops[l]);
       }
       if (stats) {
+        int64_t n_blend = 0;
+        for (int l = 0; l < kLanes; ++l) n_blend += int64_t(lane_blends[l]);
         evaluated[t] = n_eval;
         blended[t] = n_blend;
       }
@@ -307,7 +312,10 @@ void rasterize_backward(const RasterInputs<T>& in, const Binning& bin, const Ras
           for (int c = 0; c < 3; ++c) bgs[c] += double(bt.gi[c][p]) * double(bt.Tf[p]);
       }
       for (int c = 0; c < 3; ++c) tile_bg[3 * t + c] = bgs[c];
+      const int n_off = n_done;
+      alignas(64) T lane_stops[kLanes] = {0};
       for (int32_t k = bin.tile_offsets[t]; k < bin.tile_offsets[t + 1] && n_done < kPix; ++k) {
+        if (k + 8 < bin.tile_offsets[t + 1]) __builtin_prefetch(&splats[bin.gauss_ids[k + 8]]);
         const Splat<T>& s = splats[bin.gauss_ids[k]];
         for (int j = 0; j < kGradTerms; ++j)
           for (int l = 0; l < kLanes; ++l) ga[j][l] = 0;
@@ -317,10 +325,12 @@ void rasterize_backward(const RasterInputs<T>& in, const Binning& bin, const Ras
           for (int c = rows[r].c0; c <= rows[r].c1; ++c) {
             const int p0 = (rows[r].y - box.y0) * kTile + c * kLanes;
             const T px0 = T(box.x0 + c * kLanes) + T(0.5);
-            n_done += backward_chunk(bt, p0, s.mx, px0, s.A, s.B, s.C, rc.dy, rc.bdy, rc.cdy, s.o,
-                                     s.col, ga);
+            backward_chunk(bt, p0, s.mx, px0, s.A, s.B, s.C, rc.dy, rc.bdy, rc.cdy, s.o, s.col, ga,
+                           lane_stops);
           }
         }
+        n_done = n_off;
+        for (int l = 0; l < kLanes; ++l) n_done += int(lane_stops[l]);
         T* slot = slots.data() + size_t(k) * kGradTerms;
         for (int j = 0; j < kGradTerms; ++j) {
           T sum = 0;
