@@ -23,7 +23,7 @@ input value whatever their parameters hold (a mask in the forward pass: their gr
 from __future__ import annotations
 
 import math
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -208,6 +208,11 @@ class CameraParams(torch.nn.Module):
     # --- outputs --------------------------------------------------------------------------
     def _delta(self, index) -> torch.Tensor:
         return self.pose_delta[index] * self.pose_free[index]
+
+    def forward(self, image_index: int, downscale: float = 1.0, size: Sequence[int] | None = None):
+        """(viewmat [4,4], intrinsics [4]) of image ``image_index``, as :meth:`viewmat` and
+        :meth:`intrinsics`."""
+        return self.viewmat(image_index), self.intrinsics(image_index, downscale, size)
 
     def viewmat(self, image_index: int) -> torch.Tensor:
         """[4,4] float64 refined T_cw of image ``image_index``."""

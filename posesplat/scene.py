@@ -230,9 +230,9 @@ class _BinReader:
             )
 
 
-def _check_finite(path, values, what: str) -> None:
+def _check_finite(path, values, what: str, line: int | None = None) -> None:
     if not np.all(np.isfinite(np.asarray(values, dtype=np.float64))):
-        raise InputError(path, f"{what} contains NaN or inf")
+        raise InputError(path, (f"line {line}: " if line is not None else "") + f"NaN or inf in {what}")
 
 
 def _read_cameras_bin(path: Path, raw: _RawModel) -> None:
@@ -425,11 +425,11 @@ def _read_images_txt(path: Path, raw: _RawModel) -> None:
         except ValueError:
             raise InputError(path, f"line {plineno}: a POINT3D_ID of image {iid} is not an integer") from None
         xy = _floats(path, plineno, ptok[0::3] + ptok[1::3], "a 2D point coordinate")
-        _check_finite(path, xy, f"line {plineno}: the 2D points of image {iid}")
+        _check_finite(path, xy, f"the 2D points of image {iid}", line=plineno)
         pids_u = np.where(pids < 0, np.iinfo(np.uint64).max, pids).astype(np.uint64) if len(pids) else pids.astype(np.uint64)
         _add_image(path, raw, iid, cam_id, name, pose, len(pids), pids_u)
         # COLMAP's text writer writes finite numbers; NaN would make pycolmap's reader fail
-        _check_finite(path, pose, f"line {lineno}: the pose of image {iid} ({name})")
+        _check_finite(path, pose, f"the pose of image {iid} ({name})", line=lineno)
 
 
 def _read_points_txt(path: Path, raw: _RawModel) -> None:
@@ -444,7 +444,7 @@ def _read_points_txt(path: Path, raw: _RawModel) -> None:
             )
         pid = _int(path, lineno, tok[0], "point id")
         xyz = _floats(path, lineno, tok[1:4], "a point coordinate")
-        _check_finite(path, xyz, f"line {lineno}: the position of point {pid}")
+        _check_finite(path, xyz, f"the position of point {pid}", line=lineno)
         for t in tok[4:7]:
             c = _int(path, lineno, t, "a colour value")
             if not 0 <= c <= 255:
@@ -487,7 +487,7 @@ def _read_rigs_txt(path: Path, raw: _RawModel) -> None:
                     pose = _floats(path, lineno, tok[k:k + 7], "a sensor pose value")
                     if len(pose) != 7:
                         raise IndexError
-                    _check_finite(path, pose, f"line {lineno}: the pose of sensor {sid} in rig {rid}")
+                    _check_finite(path, pose, f"the pose of sensor {sid} in rig {rid}", line=lineno)
                     k += 7
         except (IndexError, ValueError):
             raise InputError(path, f"line {lineno}: rig {rid} is incomplete or malformed") from None
@@ -508,7 +508,7 @@ def _read_frames_txt(path: Path, raw: _RawModel) -> None:
         fid = _int(path, lineno, tok[0], "frame id")
         rid = _int(path, lineno, tok[1], "rig id")
         pose = _floats(path, lineno, tok[2:9], "a pose value")
-        _check_finite(path, pose, f"line {lineno}: the pose of frame {fid}")
+        _check_finite(path, pose, f"the pose of frame {fid}", line=lineno)
         nd = _int(path, lineno, tok[9], "data id count")
         rest = tok[10:]
         if len(rest) != 3 * nd:
@@ -630,7 +630,9 @@ def _precheck(path: Path, fmt: str) -> _RawModel:
     uniq, counts = np.unique(raw.point_ids, return_counts=True)
     if np.any(counts > 1):
         raise InputError(f_pts, f"point id {int(uniq[counts > 1][0])} appears twice")
-    _check_finite(f_pts, raw.point_xyz, "the 3D point positions")
+    bad = ~np.all(np.isfinite(raw.point_xyz), axis=1)
+    if np.any(bad):
+        raise InputError(f_pts, f"NaN or inf in the position of point {int(raw.point_ids[np.argmax(bad)])}")
     if len(raw.track_images):
         img_ids = np.array(sorted(raw.images), dtype=np.int64)
         npts = np.array([raw.images[i][3] for i in sorted(raw.images)], dtype=np.int64)
@@ -710,6 +712,8 @@ def _to_numpy(x) -> np.ndarray:
 
 
 def _project_so3(R: np.ndarray, what: str) -> np.ndarray:
+    if np.abs(R @ R.T - np.eye(3)).max() < 1e-12 and np.linalg.det(R) > 0:
+        return R  # already a rotation (to rounding): keep it as it is
     u, _, vt = np.linalg.svd(R)
     Rp = u @ vt
     if np.linalg.det(Rp) < 0:
@@ -896,7 +900,8 @@ class Scene:
     ``images`` is the list of registered images sorted by image id (``images[i].index == i``; this
     index is the one :class:`posesplat.cameras.CameraParams` uses); ``cameras`` maps camera id to
     :class:`CameraInfo`. Images are loaded lazily, undistorted, downscaled and kept in an LRU cache
-    bounded by ``cache_bytes``.
+    bounded by ``cache_bytes``; the tensors returned are the cached ones: do not modify them in place.
+    Images are read with OpenCV ignoring any EXIF orientation tag, as COLMAP reads them.
     """
 
     def __init__(

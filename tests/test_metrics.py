@@ -1,0 +1,199 @@
+"""posesplat.metrics: Sim(3) alignment, pose errors, PSNR, perturbations, reprojection error."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+
+from posesplat.metrics import (
+    align_sim3,
+    camera_centers,
+    mean_reprojection_error,
+    perturb,
+    pose_errors,
+    psnr,
+    reprojection_errors,
+    scene_scale,
+    umeyama,
+)
+from posesplat.scene import image_pose, load_model, pinhole_intrinsics
+
+DATA = Path(__file__).parents[2] / "shared" / "data"
+FOX = DATA / "fox"
+SACRE = DATA / "sacre_coeur"
+needs_data = pytest.mark.skipif(
+    not (FOX / "sparse" / "0").is_dir() or not (FOX / "reference_ngp").is_dir(),
+    reason=f"test data not found at {DATA} (expected ../shared/data relative to the repository root)",
+)
+
+
+@pytest.fixture(scope="module")
+def fox():
+    return load_model(FOX / "sparse" / "0")[0]
+
+
+def random_rotation(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    return pycolmap.Rotation3d(q).matrix()
+
+
+# ---------------------------------------------------------------------------------------------
+# alignment
+
+
+def test_umeyama_recovers_known_similarity():
+    rng = np.random.default_rng(0)
+    src = rng.normal(size=(20, 3)) * [3, 1, 2]
+    R, s, t = random_rotation(rng), 2.7, np.array([1.0, -4.0, 0.5])
+    tgt = s * src @ R.T + t
+    for fit in (umeyama(src, tgt), align_sim3(src, tgt)):
+        assert fit.scale == pytest.approx(s, rel=1e-12)
+        np.testing.assert_allclose(fit.rotation, R, atol=1e-12)
+        np.testing.assert_allclose(fit.translation, t, atol=1e-11)
+        np.testing.assert_allclose(fit.apply(src), tgt, atol=1e-11)
+
+
+def test_pycolmap_sim3_agrees_with_numpy_umeyama():
+    rng = np.random.default_rng(1)
+    for trial in range(5):
+        src = rng.normal(size=(30, 3))
+        tgt = 0.3 * src @ random_rotation(rng).T + rng.normal(size=3) + 0.05 * rng.normal(size=(30, 3))
+        a, b = align_sim3(src, tgt), umeyama(src, tgt)
+        assert a.scale == pytest.approx(b.scale, rel=1e-9)
+        np.testing.assert_allclose(a.rotation, b.rotation, atol=1e-9)
+        np.testing.assert_allclose(a.translation, b.translation, atol=1e-9)
+    with pytest.raises(ValueError):
+        align_sim3(src[:2], tgt[:2])
+
+
+def test_scene_scale():
+    c = np.array([[1.0, 0, 0], [-1, 0, 0], [0, 3, 0], [0, -3, 0], [0, 0, 0]])
+    assert scene_scale(c) == pytest.approx(1.0)  # distances 1, 1, 3, 3, 0: median 1
+
+
+# ---------------------------------------------------------------------------------------------
+# pose errors
+
+
+@needs_data
+def test_pose_errors_zero_and_similarity_invariant(fox):
+    e = pose_errors(fox, fox)
+    assert e["num_images"] == 50 and e["unmatched"] == []
+    assert e["rotation_deg"]["max"] < 1e-6 and e["translation_rel"]["max"] < 1e-9
+    assert e["focal_pct"]["max"] == 0 and e["pp_px"]["max"] == 0
+    assert e["rotation_deg"]["frac_below_0.1deg"] == 1.0
+    moved = pycolmap.Reconstruction(fox)
+    moved.transform(pycolmap.Sim3d(0.37, pycolmap.Rotation3d(np.array([0.3, -1.0, 0.4])), np.array([5.0, 1.0, -2.0])))
+    e = pose_errors(moved, fox)
+    assert e["rotation_deg"]["max"] < 1e-6 and e["translation_rel"]["max"] < 1e-9
+    assert e["sim3"]["scale"] == pytest.approx(1 / 0.37)
+    json.dumps(e)  # plain, JSON-serialisable
+
+
+@needs_data
+def test_pose_errors_fox_vs_instant_ngp(fox):
+    """The data README: aligned on camera centres the two agree to a median 0.0046 (cameras are
+    about 3.0 units from their centroid) and rotations to a median 0.67 degrees."""
+    ref = pycolmap.Reconstruction(str(FOX / "reference_ngp"))
+    e = pose_errors(fox, ref)
+    assert e["num_images"] == 50
+    assert e["rotation_deg"]["median"] == pytest.approx(0.67, abs=0.02)
+    assert e["scene_size"] == pytest.approx(3.0, rel=0.05)  # in the reference (instant-ngp) frame
+    assert e["translation_rel"]["median"] * e["scene_size"] == pytest.approx(0.0046, rel=0.05)
+    e2 = pose_errors(ref, fox)  # the other way round: the same relative errors
+    assert e2["translation_rel"]["median"] == pytest.approx(e["translation_rel"]["median"], rel=0.01)
+    assert e2["rotation_deg"]["median"] == pytest.approx(e["rotation_deg"]["median"], rel=1e-6)
+    # principal point (540, 960) vs (554.558, 965.268); focal 1375.49/1374.90 vs 1375.52/1374.49
+    assert e["pp_px"]["median"] == pytest.approx(math.hypot(14.558, 5.268), abs=0.01)
+    assert e["focal_pct"]["max"] == pytest.approx(100 * (1374.9044682053996 / 1374.49 - 1), rel=1e-3)
+
+
+@needs_data
+def test_perturb_then_pose_errors_has_requested_size(fox):
+    sig_r, sig_t = 0.5, 0.01
+    runs = [pose_errors(perturb(fox, rot_deg=sig_r, trans=sig_t, focal=0.03, pp=4.0, seed=s), fox) for s in range(4)]
+    # |N(0, s)| has mean s sqrt(2/pi); a 3D N(0, s^2 I) offset has mean norm s sqrt(8/pi)
+    # (200 samples: the means are within a few % of these; the alignment absorbs a little)
+    rot = np.mean([e["rotation_deg"]["mean"] for e in runs])
+    trans = np.mean([e["translation_rel"]["mean"] for e in runs])
+    assert rot == pytest.approx(sig_r * math.sqrt(2 / math.pi), rel=0.2)
+    assert trans == pytest.approx(sig_t * math.sqrt(8 / math.pi), rel=0.2)
+    e = runs[0]
+    assert e["focal_pct"]["max"] == pytest.approx(3.0, rel=1e-9)
+    assert e["focal_pct"]["mean"] == pytest.approx(3.0, rel=1e-9)
+    assert e["pp_px"]["max"] == pytest.approx(4.0, rel=1e-9)
+    # larger noise gives proportionally larger errors
+    e10 = pose_errors(perturb(fox, rot_deg=10 * sig_r, trans=10 * sig_t, seed=0), fox)
+    assert e10["rotation_deg"]["mean"] == pytest.approx(10 * e["rotation_deg"]["mean"], rel=0.1)
+    assert e10["translation_rel"]["mean"] == pytest.approx(10 * e["translation_rel"]["mean"], rel=0.1)
+    assert e10["focal_pct"]["max"] == 0
+
+
+@needs_data
+def test_perturb_is_deterministic_and_leaves_input(fox):
+    before = {i: image_pose(fox, i) for i in fox.reg_image_ids()}
+    params = np.array(fox.camera(1).params)
+    a = perturb(fox, 1.0, 0.02, 0.03, 5.0, seed=3)
+    b = perturb(fox, 1.0, 0.02, 0.03, 5.0, seed=3)
+    c = perturb(fox, 1.0, 0.02, 0.03, 5.0, seed=4)
+    for i in fox.reg_image_ids():
+        np.testing.assert_array_equal(image_pose(a, i), image_pose(b, i))
+        np.testing.assert_array_equal(image_pose(fox, i), before[i])
+    assert any(not np.allclose(image_pose(a, i), image_pose(c, i)) for i in fox.reg_image_ids())
+    np.testing.assert_array_equal(fox.camera(1).params, params)
+    pa = np.array(a.camera(1).params)
+    np.testing.assert_allclose(pa[:2], params[:2] * 1.03)
+    assert math.hypot(*(pa[2:4] - params[2:4])) == pytest.approx(5.0)
+    np.testing.assert_array_equal(pa[4:], params[4:])  # distortion kept
+    assert a.num_points3D() == fox.num_points3D()
+    z = perturb(fox, 0, 0, 0, 0, seed=1)
+    for i in fox.reg_image_ids():
+        np.testing.assert_allclose(image_pose(z, i), before[i], atol=1e-12)
+
+
+def test_perturb_rotation_about_camera_centre():
+    rec = load_model(SACRE / "sparse" / "0")[0] if (SACRE / "sparse" / "0").is_dir() else pytest.skip("no data")
+    p = perturb(rec, rot_deg=2.0, trans=0.0, seed=0)
+    np.testing.assert_allclose(camera_centers(p), camera_centers(rec), atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# PSNR and reprojection
+
+
+def test_psnr():
+    a = torch.zeros(4, 5, 3)
+    assert psnr(a, a) == math.inf
+    b = a + 0.1
+    assert psnr(a, b) == pytest.approx(20.0)
+    assert psnr(a.numpy(), b.numpy(), max_val=255.0) == pytest.approx(20 * math.log10(2550))
+    c = b.clone()
+    c[:2] = 0
+    mask = torch.zeros(4, 5, 1)
+    mask[2:] = 1
+    assert psnr(a, c, mask=mask) == pytest.approx(20.0)
+    with pytest.raises(ValueError):
+        psnr(a, torch.zeros(3))
+
+
+@needs_data
+def test_reprojection_error(fox):
+    r = reprojection_errors(fox)
+    assert r["num_observations"] == fox.compute_num_observations() and r["num_behind"] == 0
+    assert r["mean_per_point"] == pytest.approx(fox.compute_mean_reprojection_error(), abs=1e-3)
+    assert 0.5 < r["mean"] < 2.0
+    K = {1: pinhole_intrinsics(fox.camera(1))}
+    assert mean_reprojection_error(fox, intrinsics=K) == pytest.approx(r["mean"], rel=1e-12)
+    p = perturb(fox, 0.2, 0.002, 0.01, 3.0, seed=2)
+    rp = reprojection_errors(p)
+    assert rp["mean"] > 3 * r["mean"]
+    vm = {i: torch.from_numpy(image_pose(p, i)) for i in p.reg_image_ids()}
+    same = reprojection_errors(fox, vm, {1: pinhole_intrinsics(p.camera(1))})
+    assert same["mean"] == pytest.approx(rp["mean"], rel=1e-9)
