@@ -272,7 +272,8 @@ def project(
     uc = torch.minimum(torch.maximum(u, (-mw - cx) / fx), (width + mw - cx) / fx)
     vc = torch.minimum(torch.maximum(v, (-mh - cy) / fy), (height + mh - cy) / fy)
     zero = torch.zeros_like(z)
-    jac = torch.stack([fx / z_safe, zero, -fx * uc / z_safe, zero, fy / z_safe, -fy * vc / z_safe], -1).reshape(-1, 2, 3)
+    jac = torch.stack([fx / z_safe, zero, -fx * uc / z_safe, zero, fy / z_safe, -fy * vc / z_safe], -1)
+    jac = jac.reshape(-1, 2, 3)
     cov2 = jac @ cov_cam @ jac.transpose(1, 2)
     a = cov2[:, 0, 0] + COV2D_BLUR
     b = cov2[:, 0, 1]
@@ -364,8 +365,8 @@ def _blend_pairs(gauss: torch.Tensor, box, width: int, height: int, feats: torch
     ends = torch.cumsum(bw * bh, 0)
     total = int(ends[-1]) if len(ends) else 0
     cuts = [0]
-    targets = torch.arange(_PAIR_CHUNK, total, _PAIR_CHUNK, device=device)
-    for k in torch.searchsorted(ends, targets, right=True).tolist():
+    targets = torch.tensor(list(range(_PAIR_CHUNK, total, _PAIR_CHUNK)), dtype=ends.dtype, device=device)
+    for k in torch.searchsorted(ends, targets, right=True).tolist():  # Gaussians within each target
         if k > cuts[-1]:
             cuts.append(k)
     if cuts[-1] < len(gauss):
@@ -376,9 +377,10 @@ def _blend_pairs(gauss: torch.Tensor, box, width: int, height: int, feats: torch
         # Rows of the boxes first, then the pixels of each row: no division per pair.
         row_rank = torch.repeat_interleave(torch.arange(a, b, device=device), bh[a:b])
         row_first = torch.cumsum(bh[a:b], 0) - bh[a:b]
-        row_y = y0.index_select(0, row_rank) + (torch.arange(len(row_rank), device=device) - row_first.index_select(0, row_rank - a))
+        row_in_box = torch.arange(len(row_rank), device=device) - row_first.index_select(0, row_rank - a)
+        row_y = y0.index_select(0, row_rank) + row_in_box
         row_w = bw.index_select(0, row_rank)
-        row_x_offset = x0.index_select(0, row_rank) - (torch.cumsum(row_w, 0) - row_w)  # px = pair index + offset
+        row_x_offset = x0.index_select(0, row_rank) - (torch.cumsum(row_w, 0) - row_w)  # px = pair id + offset
         row = torch.repeat_interleave(torch.arange(len(row_rank), device=device), row_w)
         px = torch.arange(len(row), device=device) + row_x_offset.index_select(0, row)
         py = row_y.index_select(0, row)
@@ -483,8 +485,8 @@ def composite(
     py = torch.div(pix, width, rounding_mode="floor")
     alpha = _pair_alpha(geo, px, py)
     logs = torch.log1p(-alpha.double())  # float64: the transmittance of long lists stays exact
-    trans = torch.exp(_exclusive_log_transmittance(logs, starts)).to(dtype)
-    contrib = ((alpha * trans) * rgb).T  # [P, 3]
+    t_before = torch.exp(_exclusive_log_transmittance(logs, starts)).to(dtype)  # T before each pair
+    contrib = ((alpha * t_before) * rgb).T  # [P, 3]
     image = torch.zeros(width * height, 3, dtype=dtype, device=device).index_add(0, pix, contrib)
     t_final = torch.exp(torch.zeros(width * height, dtype=torch.float64, device=device).index_add(0, pix, logs))
     t_final = t_final.to(dtype)

@@ -221,6 +221,22 @@ def test_single_isotropic_gaussian_by_hand():
     assert out.alpha[0, 0].item() == 0.0
 
 
+def test_alpha_clamp_and_near_plane():
+    # o = 1 centred on pixel (3, 2)'s centre: alpha = min(0.99, 1) = 0.99 there.
+    bg = torch.tensor([0.0, 0.5, 1.0], dtype=F64)
+    t = lambda *a: torch.tensor(a, dtype=F64)  # noqa: E731
+    image, alpha = reference.composite(t([3.5, 2.5]), t([2.0, 0.0, 2.0]), t(1.0), t([1.0, 1.0, 1.0]), t(1.0), 6, 5, bg)
+    torch.testing.assert_close(image[2, 3], 0.99 + 0.01 * bg)
+    assert alpha[2, 3].item() == pytest.approx(0.99, rel=1e-14)
+    # Near plane: z < near is culled, z == near is not.
+    means = torch.tensor([[0.0, 0.0, 0.005], [0.0, 0.0, 0.01], [0.0, 0.0, 0.5], [0.0, 0.0, 0.6]], dtype=F64)
+    args = (means, torch.tensor([[1.0, 0, 0, 0]] * 4, dtype=F64), torch.full((4, 3), 1e-3, dtype=F64),
+            torch.full((4,), 0.5, dtype=F64), torch.ones(4, 3, dtype=F64), torch.eye(4, dtype=F64),
+            torch.tensor([10.0, 10.0, 4.0, 4.0], dtype=F64), 8, 8)
+    assert (reference.project(*args).radii > 0).tolist() == [False, True, True, True]
+    assert (reference.project(*args, near=0.6).radii > 0).tolist() == [False, False, False, True]
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_render_matches_dense_loop(seed):
     scene = random_scene(seed, sh_degree=[None, 0, 1, 3][seed])
@@ -417,7 +433,7 @@ def gradcheck_scene(seed, sh_degree=None, with_clamp=True):
 def test_gradcheck_all_inputs_with_frustum_clamp():
     scene = gradcheck_scene(21)
     width, height = scene["width"], scene["height"]
-    (fx, _, cx, _), u = scene["intrinsics"].tolist(), None
+    fx, _, cx, _ = scene["intrinsics"].tolist()
     proj = reference.project(*(scene[k] for k in ("means", "quats", "scales", "opacities", "colors", "viewmat",
                                                   "intrinsics")), width, height)
     u = (proj.means2d[0, 0].item() - cx) / fx
@@ -444,6 +460,12 @@ def test_gradcheck_intrinsics_clamp_path_matters():
                                  scene["colors"], scene["viewmat"], intr, scene["width"], scene["height"])
         return proj.conics[0]
 
+    fx, _, cx, _ = k.tolist()
+    proj = reference.project(scene["means"], scene["quats"], scene["scales"], scene["opacities"],
+                             scene["colors"], scene["viewmat"], k, scene["width"], scene["height"])
+    assert proj.valid[0] and (proj.means2d[0, 0].item() - cx) / fx > (1.15 * scene["width"] - cx) / fx
+    (grad,) = torch.autograd.grad(conic0(k).sum(), k)
+    assert grad[2].abs() > 1e-6  # cx moves the clamp bound, hence J, hence the conic
     assert torch.autograd.gradcheck(conic0, (k,), eps=1e-6, atol=1e-8, rtol=1e-5)
 
 
@@ -452,12 +474,13 @@ def test_gradcheck_sh3_covars_and_viewmat():
     rq = reference.quat_to_rotmat(scene["quats"]) * scene["scales"][:, None, :]
     cov = rq @ rq.transpose(1, 2)
     covars = torch.stack([cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]], 1)
-    inputs = [t.clone().requires_grad_(True) for t in (scene["means"], covars, scene["colors"], scene["viewmat"],
-                                                       scene["intrinsics"])]
+    # SH coefficients fixed (their own gradient is checked on the projected colours below): the image
+    # still depends on viewmat through the view direction as well as through the projection.
+    inputs = [t.clone().requires_grad_(True) for t in (scene["means"], covars, scene["viewmat"], scene["intrinsics"])]
 
-    def f(means, cov6, sh, viewmat, intr):
-        out = reference.render(means, None, None, scene["opacities"], sh, viewmat, intr, scene["width"],
-                               scene["height"], covars=cov6)
+    def f(means, cov6, viewmat, intr):
+        out = reference.render(means, None, None, scene["opacities"], scene["colors"], viewmat, intr,
+                               scene["width"], scene["height"], covars=cov6)
         return out.image
 
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
@@ -475,13 +498,14 @@ def test_sh3_colour_has_gradient_to_viewmat():
     proj0 = reference.project(scene["means"], scene["quats"], scene["scales"], scene["opacities"],
                               scene["colors"], viewmat, scene["intrinsics"], scene["width"], scene["height"],
                               sh_degree=0)
-    (grad0,) = torch.autograd.grad(proj0.colors.sum(), viewmat, allow_unused=True)
-    assert grad0 is None or torch.all(grad0 == 0)
-    # And it matches a finite difference of the camera centre through t.
-    fun = lambda vm: reference.project(scene["means"], scene["quats"], scene["scales"],  # noqa: E731
-                                       scene["opacities"], scene["colors"], vm, scene["intrinsics"],
-                                       scene["width"], scene["height"]).colors
-    assert torch.autograd.gradcheck(fun, (viewmat,), eps=1e-6, atol=1e-7, rtol=1e-5)
+    assert not proj0.colors.requires_grad
+    # And it matches finite differences (camera centre and view direction), also to the coefficients.
+    def colours(vm, means, sh):
+        return reference.project(means, scene["quats"], scene["scales"], scene["opacities"], sh, vm,
+                                 scene["intrinsics"], scene["width"], scene["height"]).colors
+
+    inputs = (viewmat, scene["means"].clone().requires_grad_(True), scene["colors"].clone().requires_grad_(True))
+    assert torch.autograd.gradcheck(colours, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
 
 
 def test_means2d_grad_is_the_2d_mean_gradient():
