@@ -14,11 +14,15 @@ constexpr int64_t kGrain = 512;   // Gaussians per parallel work item
 constexpr int64_t kBlock = 1024;  // fixed reduction block for camera gradients
 constexpr int kCamTerms = 16;     // dR (9), dt (3), dfx, dfy, dcx, dcy
 
-template <typename T>
+// Per-Gaussian math runs in double whatever the storage type: near-plane Gaussians make J and
+// its derivatives (1/z^3) ill-conditioned in float, and this part is cheap next to compositing.
+using D = double;
+
 struct Camera {
-  T R[3][3], t[3], fx, fy, cx, cy, campos[3];
-  T lox, hix, loy, hiy;  // J clamp limits on x/z and y/z
-  Camera(const ProjectInputs<T>& in) {
+  D R[3][3], t[3], fx, fy, cx, cy, campos[3];
+  D lox, hix, loy, hiy;  // J clamp limits on x/z and y/z
+  template <typename T>
+  explicit Camera(const ProjectInputs<T>& in) {
     for (int r = 0; r < 3; ++r) {
       for (int c = 0; c < 3; ++c) R[r][c] = in.viewmat[r * 4 + c];
       t[r] = in.viewmat[r * 4 + 3];
@@ -28,20 +32,21 @@ struct Camera {
     cx = in.intrinsics[2];
     cy = in.intrinsics[3];
     for (int c = 0; c < 3; ++c) campos[c] = -(R[0][c] * t[0] + R[1][c] * t[1] + R[2][c] * t[2]);
-    const T m = T(kFrustumMargin), W = T(in.width), H = T(in.height);
+    const D m = kFrustumMargin, W = in.width, H = in.height;
     lox = (-m * W - cx) / fx;
-    hix = ((T(1) + m) * W - cx) / fx;
+    hix = ((1 + m) * W - cx) / fx;
     loy = (-m * H - cy) / fy;
-    hiy = ((T(1) + m) * H - cy) / fy;
+    hiy = ((1 + m) * H - cy) / fy;
   }
 };
 
 // Rotation matrix of the normalised quaternion (w,x,y,z).
 template <typename T>
-void quat_to_rot(const T* q, T n[4], T& norm, T Rq[3][3]) {
+void quat_to_rot(const T* qt, D n[4], D& norm, D Rq[3][3]) {
+  const D q[4] = {D(qt[0]), D(qt[1]), D(qt[2]), D(qt[3])};
   norm = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
   for (int k = 0; k < 4; ++k) n[k] = q[k] / norm;
-  const T w = n[0], x = n[1], y = n[2], z = n[3];
+  const D w = n[0], x = n[1], y = n[2], z = n[3];
   Rq[0][0] = 1 - 2 * (y * y + z * z);
   Rq[0][1] = 2 * (x * y - w * z);
   Rq[0][2] = 2 * (x * z + w * y);
@@ -54,8 +59,8 @@ void quat_to_rot(const T* q, T n[4], T& norm, T Rq[3][3]) {
 }
 
 template <typename T>
-void world_cov(const ProjectInputs<T>& in, int64_t i, T S3[3][3], T M[3][3], T n[4], T& qn,
-               T Rq[3][3]) {
+void world_cov(const ProjectInputs<T>& in, int64_t i, D S3[3][3], D M[3][3], D n[4], D& qn,
+               D Rq[3][3]) {
   if (in.covars) {
     const T* c = in.covars + 6 * i;
     S3[0][0] = c[0]; S3[0][1] = S3[1][0] = c[1]; S3[0][2] = S3[2][0] = c[2];
@@ -65,7 +70,7 @@ void world_cov(const ProjectInputs<T>& in, int64_t i, T S3[3][3], T M[3][3], T n
   quat_to_rot(in.quats + 4 * i, n, qn, Rq);
   const T* s = in.scales + 3 * i;
   for (int r = 0; r < 3; ++r)
-    for (int c = 0; c < 3; ++c) M[r][c] = Rq[r][c] * s[c];
+    for (int c = 0; c < 3; ++c) M[r][c] = Rq[r][c] * D(s[c]);
   for (int r = 0; r < 3; ++r)
     for (int c = 0; c < 3; ++c)
       S3[r][c] = M[r][0] * M[c][0] + M[r][1] * M[c][1] + M[r][2] * M[c][2];
@@ -142,32 +147,32 @@ int sh_basis(int degree, T x, T y, T z, T b[16], T d[16][3]) {
 }
 
 // Everything the forward computes for one Gaussian, kept for the backward.
-template <typename T>
 struct Proj {
   bool visible = false;
-  T pc[3];
-  T S3[3][3], M[3][3], n[4], qn, Rq[3][3];
-  T Sc[3][3];
-  T u, v, uc, vc;
+  D p[3], pc[3];
+  D S3[3][3], M[3][3], n[4], qn, Rq[3][3];
+  D Sc[3][3];
+  D u, v, uc, vc;
   bool clamp_x, clamp_y;
-  T J[2][3];
-  T a, b, c, det, A, B, C;
-  T mx, my;
-  T ex, ey;
+  D J[2][3];
+  D a, b, c, det, A, B, C;
+  D mx, my;
+  D ex, ey;
 };
 
 template <typename T>
-void project_one(const ProjectInputs<T>& in, const Camera<T>& cam, int64_t i, Proj<T>& P) {
+void project_one(const ProjectInputs<T>& in, const Camera& cam, int64_t i, Proj& P) {
   P.visible = false;
-  const T* p = in.means + 3 * i;
+  const D* p = P.p;
+  for (int r = 0; r < 3; ++r) P.p[r] = in.means[3 * i + r];
   for (int r = 0; r < 3; ++r)
     P.pc[r] = cam.R[r][0] * p[0] + cam.R[r][1] * p[1] + cam.R[r][2] * p[2] + cam.t[r];
-  const T z = P.pc[2];
-  if (!(z >= in.near_plane)) return;  // also rejects NaN
-  const T o = in.opacities[i];
-  if (!(o >= T(kAlphaMin))) return;   // can never reach alpha 1/255
+  const D z = P.pc[2];
+  if (!(z >= D(in.near_plane))) return;  // also rejects NaN
+  const D o = in.opacities[i];
+  if (!(o >= kAlphaMin)) return;         // can never reach alpha 1/255
   world_cov(in, i, P.S3, P.M, P.n, P.qn, P.Rq);
-  T tmp[3][3];
+  D tmp[3][3];
   mul3(cam.R, P.S3, tmp);
   mul3t(tmp, cam.R, P.Sc);
   P.u = P.pc[0] / z;
@@ -178,14 +183,14 @@ void project_one(const ProjectInputs<T>& in, const Camera<T>& cam, int64_t i, Pr
   P.clamp_y = P.v < cam.loy || P.v > cam.hiy;
   P.J[0][0] = cam.fx / z; P.J[0][1] = 0; P.J[0][2] = -cam.fx * P.uc / z;
   P.J[1][0] = 0; P.J[1][1] = cam.fy / z; P.J[1][2] = -cam.fy * P.vc / z;
-  T JS[2][3];
+  D JS[2][3];
   for (int r = 0; r < 2; ++r)
     for (int c = 0; c < 3; ++c)
       JS[r][c] = P.J[r][0] * P.Sc[0][c] + P.J[r][1] * P.Sc[1][c] + P.J[r][2] * P.Sc[2][c];
   auto s2 = [&](int r, int c) { return JS[r][0] * P.J[c][0] + JS[r][1] * P.J[c][1] + JS[r][2] * P.J[c][2]; };
-  P.a = s2(0, 0) + T(kCov2dBlur);
+  P.a = s2(0, 0) + kCov2dBlur;
   P.b = s2(0, 1);
-  P.c = s2(1, 1) + T(kCov2dBlur);
+  P.c = s2(1, 1) + kCov2dBlur;
   P.det = P.a * P.c - P.b * P.b;
   if (!(P.det > 0)) return;
   P.A = P.c / P.det;
@@ -193,20 +198,22 @@ void project_one(const ProjectInputs<T>& in, const Camera<T>& cam, int64_t i, Pr
   P.C = P.a / P.det;
   P.mx = cam.fx * P.u + cam.cx;
   P.my = cam.fy * P.v + cam.cy;
-  const T q = 2 * std::log(T(255) * o);
+  const D q = 2 * std::log(255 * o);
   P.ex = std::sqrt(q * P.a);
   P.ey = std::sqrt(q * P.c);
   // a pixel u is inside when its centre u + 0.5 lies within [mx - ex, mx + ex]
-  const T x_first = std::ceil(P.mx - P.ex - T(0.5)), x_last = std::floor(P.mx + P.ex - T(0.5));
-  const T y_first = std::ceil(P.my - P.ey - T(0.5)), y_last = std::floor(P.my + P.ey - T(0.5));
-  if (!(x_last >= 0 && x_first <= T(in.width - 1) && y_last >= 0 && y_first <= T(in.height - 1)))
-    return;
+  // the box is tested on the values the rasterizer receives (storage type T)
+  const D mxs = T(P.mx), mys = T(P.my), exs = T(P.ex), eys = T(P.ey);
+  const D x_first = std::ceil(mxs - exs - 0.5), x_last = std::floor(mxs + exs - 0.5);
+  const D y_first = std::ceil(mys - eys - 0.5), y_last = std::floor(mys + eys - 0.5);
+  if (!(std::max(x_first, 0.0) <= std::min(x_last, D(in.width - 1)) &&
+        std::max(y_first, 0.0) <= std::min(y_last, D(in.height - 1))))
+    return;  // no pixel centre of the image inside the footprint's box
   P.visible = true;
 }
 
-template <typename T>
-void view_dir(const Camera<T>& cam, const T* p, T d[3], T& len) {
-  T dir[3];
+inline void view_dir(const Camera& cam, const D* p, D d[3], D& len) {
+  D dir[3];
   for (int k = 0; k < 3; ++k) dir[k] = p[k] - cam.campos[k];
   len = std::sqrt(dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]);
   for (int k = 0; k < 3; ++k) d[k] = dir[k] / len;
@@ -216,9 +223,9 @@ void view_dir(const Camera<T>& cam, const T* p, T d[3], T& len) {
 
 template <typename T>
 void project_forward(const ProjectInputs<T>& in, const ProjectOutputs<T>& out) {
-  const Camera<T> cam(in);
+  const Camera cam(in);
   parallel_for(in.n, kGrain, [&](int64_t b, int64_t e) {
-    Proj<T> P;
+    Proj P;
     for (int64_t i = b; i < e; ++i) {
       project_one(in, cam, i, P);
       out.depths[i] = P.pc[2];
@@ -237,16 +244,16 @@ void project_forward(const ProjectInputs<T>& in, const ProjectOutputs<T>& out) {
       out.conics[3 * i + 2] = P.C;
       out.extents[2 * i] = P.ex;
       out.extents[2 * i + 1] = P.ey;
-      out.radii[i] = int32_t(std::ceil(std::max(P.ex, P.ey)));
+      out.radii[i] = int32_t(std::ceil(std::max(D(T(P.ex)), D(T(P.ey)))));
       if (out.colors) {
-        T d[3], len, basis[16];
-        view_dir(cam, in.means + 3 * i, d, len);
-        const int nb = sh_basis<T>(in.sh_degree, d[0], d[1], d[2], basis, nullptr);
+        D d[3], len, basis[16];
+        view_dir(cam, P.p, d, len);
+        const int nb = sh_basis<D>(in.sh_degree, d[0], d[1], d[2], basis, nullptr);
         const T* sh = in.sh + int64_t(in.sh_k) * 3 * i;
         for (int ch = 0; ch < 3; ++ch) {
-          T acc = 0;
+          D acc = 0;
           for (int k = 0; k < nb; ++k) acc += basis[k] * sh[3 * k + ch];
-          out.colors[3 * i + ch] = std::max(acc + T(0.5), T(0));
+          out.colors[3 * i + ch] = std::max(acc + D(0.5), D(0));
         }
       }
     }
@@ -255,12 +262,12 @@ void project_forward(const ProjectInputs<T>& in, const ProjectOutputs<T>& out) {
 
 template <typename T>
 void project_backward(const ProjectInputs<T>& in, const ProjectGrads<T>& g) {
-  const Camera<T> cam(in);
+  const Camera cam(in);
   const int64_t n = in.n;
   const bool want_cam = g.viewmat || g.intrinsics;
   std::vector<double> camterms(want_cam ? size_t(n) * kCamTerms : 0, 0.0);
   parallel_for(n, kGrain, [&](int64_t b, int64_t e) {
-    Proj<T> P;
+    Proj P;
     for (int64_t i = b; i < e; ++i) {
       if (g.means) g.means[3 * i] = g.means[3 * i + 1] = g.means[3 * i + 2] = 0;
       if (g.quats) for (int k = 0; k < 4; ++k) g.quats[4 * i + k] = 0;
@@ -270,36 +277,36 @@ void project_backward(const ProjectInputs<T>& in, const ProjectGrads<T>& g) {
       if (g.radii[i] == 0) continue;
       project_one(in, cam, i, P);
       if (!P.visible) continue;
-      const T* p = in.means + 3 * i;
-      const T z = P.pc[2];
-      T gR[3][3] = {{0, 0, 0}, {0, 0, 0}, {0, 0, 0}}, gt[3] = {0, 0, 0}, gp[3] = {0, 0, 0};
-      T gfx = 0, gfy = 0, gcx = 0, gcy = 0;
-      T gpc[3] = {0, 0, 0};
+      const D* p = P.p;
+      const D z = P.pc[2];
+      D gR[3][3] = {{0, 0, 0}, {0, 0, 0}, {0, 0, 0}}, gt[3] = {0, 0, 0}, gp[3] = {0, 0, 0};
+      D gfx = 0, gfy = 0, gcx = 0, gcy = 0;
+      D gpc[3] = {0, 0, 0};
 
       // colour: SH through the view direction from the camera centre
       if (g.g_colors && in.sh) {
-        T d[3], len, basis[16], db[16][3];
+        D d[3], len, basis[16], db[16][3];
         view_dir(cam, p, d, len);
-        const int nb = sh_basis<T>(in.sh_degree, d[0], d[1], d[2], basis, db);
+        const int nb = sh_basis<D>(in.sh_degree, d[0], d[1], d[2], basis, db);
         const T* sh = in.sh + int64_t(in.sh_k) * 3 * i;
-        T gc[3];
+        D gc[3];
         for (int ch = 0; ch < 3; ++ch) {
-          T acc = 0;
+          D acc = 0;
           for (int k = 0; k < nb; ++k) acc += basis[k] * sh[3 * k + ch];
-          gc[ch] = (acc + T(0.5) > 0) ? g.g_colors[3 * i + ch] : T(0);  // clamp at 0
+          gc[ch] = (acc + D(0.5) > 0) ? g.g_colors[3 * i + ch] : D(0);  // clamp at 0
         }
-        T gd[3] = {0, 0, 0};
+        D gd[3] = {0, 0, 0};
         for (int k = 0; k < nb; ++k) {
-          const T w = sh[3 * k] * gc[0] + sh[3 * k + 1] * gc[1] + sh[3 * k + 2] * gc[2];
+          const D w = sh[3 * k] * gc[0] + sh[3 * k + 1] * gc[1] + sh[3 * k + 2] * gc[2];
           for (int c = 0; c < 3; ++c) gd[c] += w * db[k][c];
           if (g.sh)
             for (int ch = 0; ch < 3; ++ch) g.sh[int64_t(3 * in.sh_k) * i + 3 * k + ch] = basis[k] * gc[ch];
         }
-        const T dot = d[0] * gd[0] + d[1] * gd[1] + d[2] * gd[2];
-        T gdir[3];
+        const D dot = d[0] * gd[0] + d[1] * gd[1] + d[2] * gd[2];
+        D gdir[3];
         for (int c = 0; c < 3; ++c) gdir[c] = (gd[c] - d[c] * dot) / len;
         for (int c = 0; c < 3; ++c) gp[c] += gdir[c];
-        // campos = -R^T t, gradient -gdir
+        // campos = -R^D t, gradient -gdir
         for (int r = 0; r < 3; ++r)
           for (int c = 0; c < 3; ++c) {
             gR[r][c] += cam.t[r] * gdir[c];
@@ -308,27 +315,27 @@ void project_backward(const ProjectInputs<T>& in, const ProjectGrads<T>& g) {
       }
 
       // conic -> 2D covariance
-      const T gA = g.g_conics ? g.g_conics[3 * i] : T(0);
-      const T gB = g.g_conics ? g.g_conics[3 * i + 1] : T(0);
-      const T gC = g.g_conics ? g.g_conics[3 * i + 2] : T(0);
-      const T A = P.A, B = P.B, C = P.C;
-      const T ga = -A * A * gA - A * B * gB - B * B * gC;
-      const T gb = -2 * A * B * gA - (A * C + B * B) * gB - 2 * B * C * gC;
-      const T gc2 = -B * B * gA - B * C * gB - C * C * gC;
-      const T G2[2][2] = {{ga, gb / 2}, {gb / 2, gc2}};
-      // S2 = J Sc J^T: dSc = J^T G J, dJ = 2 G J Sc
-      T GSc[3][3];
+      const D gA = g.g_conics ? g.g_conics[3 * i] : D(0);
+      const D gB = g.g_conics ? g.g_conics[3 * i + 1] : D(0);
+      const D gC = g.g_conics ? g.g_conics[3 * i + 2] : D(0);
+      const D A = P.A, B = P.B, C = P.C;
+      const D ga = -A * A * gA - A * B * gB - B * B * gC;
+      const D gb = -2 * A * B * gA - (A * C + B * B) * gB - 2 * B * C * gC;
+      const D gc2 = -B * B * gA - B * C * gB - C * C * gC;
+      const D G2[2][2] = {{ga, gb / 2}, {gb / 2, gc2}};
+      // S2 = J Sc J^D: dSc = J^D G J, dJ = 2 G J Sc
+      D GSc[3][3];
       for (int r = 0; r < 3; ++r)
         for (int c = 0; c < 3; ++c) {
-          T s = 0;
+          D s = 0;
           for (int k = 0; k < 2; ++k)
             for (int l = 0; l < 2; ++l) s += P.J[k][r] * G2[k][l] * P.J[l][c];
           GSc[r][c] = s;
         }
-      T GJ[2][3];
+      D GJ[2][3];
       for (int r = 0; r < 2; ++r)
         for (int c = 0; c < 3; ++c) {
-          T s = 0;
+          D s = 0;
           for (int k = 0; k < 2; ++k)
             for (int l = 0; l < 3; ++l) s += G2[r][k] * P.J[k][l] * P.Sc[l][c];
           GJ[r][c] = 2 * s;
@@ -355,8 +362,8 @@ void project_backward(const ProjectInputs<T>& in, const ProjectGrads<T>& g) {
         gfy += GJ[1][2] * (-P.pc[1] / (z * z));
       }
       // 2D mean
-      const T gmx = g.g_means2d ? g.g_means2d[2 * i] : T(0);
-      const T gmy = g.g_means2d ? g.g_means2d[2 * i + 1] : T(0);
+      const D gmx = g.g_means2d ? g.g_means2d[2 * i] : D(0);
+      const D gmy = g.g_means2d ? g.g_means2d[2 * i + 1] : D(0);
       gpc[0] += gmx * cam.fx / z;
       gpc[1] += gmy * cam.fy / z;
       gpc[2] += -gmx * cam.fx * P.pc[0] / (z * z) - gmy * cam.fy * P.pc[1] / (z * z);
@@ -365,14 +372,14 @@ void project_backward(const ProjectInputs<T>& in, const ProjectGrads<T>& g) {
       gcx += gmx;
       gcy += gmy;
       if (g.g_depths) gpc[2] += g.g_depths[i];
-      // Sc = R S3 R^T: dS3 = R^T GSc R, dR += 2 GSc R S3
-      T tmp[3][3], GS3[3][3], RS3[3][3];
+      // Sc = R S3 R^D: dS3 = R^D GSc R, dR += 2 GSc R S3
+      D tmp[3][3], GS3[3][3], RS3[3][3];
       mult3(cam.R, GSc, tmp);
       mul3(tmp, cam.R, GS3);
       mul3(cam.R, P.S3, RS3);
       for (int r = 0; r < 3; ++r)
         for (int c = 0; c < 3; ++c) {
-          T s = 0;
+          D s = 0;
           for (int k = 0; k < 3; ++k) s += GSc[r][k] * RS3[k][c];
           gR[r][c] += 2 * s;
         }
@@ -393,11 +400,11 @@ void project_backward(const ProjectInputs<T>& in, const ProjectGrads<T>& g) {
           o[3] = GS3[1][1]; o[4] = GS3[1][2] + GS3[2][1]; o[5] = GS3[2][2];
         }
       } else if (g.quats || g.scales) {
-        // S3 = M M^T, M = Rq diag(s): dM = 2 GS3 M
-        T GM[3][3];
+        // S3 = M M^D, M = Rq diag(s): dM = 2 GS3 M
+        D GM[3][3];
         mul3(GS3, P.M, GM);
         const T* s = in.scales + 3 * i;
-        T gRq[3][3];
+        D gRq[3][3];
         for (int r = 0; r < 3; ++r)
           for (int c = 0; c < 3; ++c) {
             GM[r][c] *= 2;
@@ -407,8 +414,8 @@ void project_backward(const ProjectInputs<T>& in, const ProjectGrads<T>& g) {
           for (int c = 0; c < 3; ++c)
             g.scales[3 * i + c] = GM[0][c] * P.Rq[0][c] + GM[1][c] * P.Rq[1][c] + GM[2][c] * P.Rq[2][c];
         if (g.quats) {
-          const T w = P.n[0], x = P.n[1], y = P.n[2], zq = P.n[3];
-          T gn[4];
+          const D w = P.n[0], x = P.n[1], y = P.n[2], zq = P.n[3];
+          D gn[4];
           gn[0] = 2 * (-zq * gRq[0][1] + y * gRq[0][2] + zq * gRq[1][0] - x * gRq[1][2] - y * gRq[2][0] + x * gRq[2][1]);
           gn[1] = 2 * (y * gRq[0][1] + zq * gRq[0][2] + y * gRq[1][0] - 2 * x * gRq[1][1] - w * gRq[1][2] +
                        zq * gRq[2][0] + w * gRq[2][1] - 2 * x * gRq[2][2]);
@@ -416,7 +423,7 @@ void project_backward(const ProjectInputs<T>& in, const ProjectGrads<T>& g) {
                        w * gRq[2][0] + zq * gRq[2][1] - 2 * y * gRq[2][2]);
           gn[3] = 2 * (-2 * zq * gRq[0][0] - w * gRq[0][1] + x * gRq[0][2] + w * gRq[1][0] - 2 * zq * gRq[1][1] +
                        y * gRq[1][2] + x * gRq[2][0] + y * gRq[2][1]);
-          const T dot = P.n[0] * gn[0] + P.n[1] * gn[1] + P.n[2] * gn[2] + P.n[3] * gn[3];
+          const D dot = P.n[0] * gn[0] + P.n[1] * gn[1] + P.n[2] * gn[2] + P.n[3] * gn[3];
           for (int k = 0; k < 4; ++k) g.quats[4 * i + k] = (gn[k] - P.n[k] * dot) / P.qn;
         }
       }

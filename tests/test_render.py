@@ -16,8 +16,9 @@ CASES = [(seed, n) for seed, n in [(0, 1), (1, 10), (2, 200), (3, 2000), (4, 500
 
 def _loss(out, seed=7):
     g = torch.Generator().manual_seed(seed)
-    w = torch.randn(out.image.shape, generator=g, dtype=out.image.dtype)
-    wa = torch.randn(out.alpha.shape, generator=g, dtype=out.alpha.dtype)
+    # drawn in float64 whatever the dtype, so that float32 and float64 runs see the same weights
+    w = torch.randn(out.image.shape, generator=g, dtype=torch.float64).to(out.image.dtype)
+    wa = torch.randn(out.alpha.shape, generator=g, dtype=torch.float64).to(out.alpha.dtype)
     return (out.image * w).sum() + (out.alpha * wa).sum()
 
 
