@@ -1,0 +1,66 @@
+# posesplat refine-cameras: the defaults, every key (posesplat/config.py is the schema).
+# Any other config file may give only the keys it changes: it is merged over these defaults.
+# On the command line: refine-cameras --config configs/x.yaml --set optim.steps=500 --set cameras.focal=false
+
+data:
+  downscale: 4.0          # images are rendered at 1/downscale of full resolution (>= 1)
+  cache_mb: 1024          # bound of the decoded-image cache, MiB
+  max_images: 0           # use at most this many images; 0 = all
+
+splats:
+  sh_degree: 3            # final spherical-harmonics degree (0..3)
+  sh_every: 400           # raise the active SH degree by one every N steps
+  init_opacity: 0.1       # opacity of the Gaussians seeded from the COLMAP points, in (0, 1)
+  knn: 3                  # initial scale from the mean distance to this many nearest points
+  strategy: 3dgs          # densification: 3dgs | mcmc | none
+  densify_from: 200       # first step that densifies
+  densify_until: 1500     # last step that densifies (>= densify_from)
+  densify_every: 100      # densify every N steps
+  grad_threshold_px: 0.2  # split/clone Gaussians whose mean 2D-mean gradient exceeds this (pixels)
+  prune_opacity: 0.005    # prune Gaussians fainter than this
+  max_gaussians: 150000   # upper bound on the number of Gaussians
+  opacity_reset_every: 0  # reset opacities every N steps; 0 = never
+  lr_means: 1.6e-4        # learning rates (>= 0)
+  lr_scales: 5.0e-3
+  lr_quats: 1.0e-3
+  lr_opacity: 5.0e-2
+  lr_sh0: 2.5e-3
+  lr_shN: 1.25e-4
+
+cameras:
+  poses: true             # refine every image's rotation and translation
+  focal: true             # refine each camera's fx, fy
+  principal_point: true   # refine each camera's cx, cy
+  tie_fx_fy: false        # one focal length per camera (fx = fy moved together)
+  fixed_images: []        # image names held fixed (e.g. [0001.jpg]); gauge anchors
+  fixed_cameras: []       # COLMAP camera ids whose intrinsics are held fixed
+  warmup: 300             # splat-only steps before the cameras move
+  lr_pose: 1.0e-3         # learning rates per conditioned unit (see `condition`)
+  lr_focal: 5.0e-4
+  lr_pp: 5.0e-4
+  condition: true         # scale steps so a unit step moves points ~1 px for every parameter
+  lr_decay: 0.1           # final lr / initial lr of the exponential schedule, all groups, in (0, 1]
+
+optim:
+  steps: 2000             # optimisation steps (> 0)
+  batch: 1                # images per step
+  l1_weight: 0.8          # photometric loss = l1_weight * L1 + ssim_weight * (1 - SSIM)
+  ssim_weight: 0.2        # in [0, 1]
+  coarse_to_fine: [4, 2, 1]   # pyramid factors relative to data.downscale, non-increasing;
+                              # [1] = no pyramid
+  coarse_to_fine_switch: []   # [] = equal parts of the steps, one per factor; else the steps at
+                              # which each next factor starts, e.g. [300, 900] for [4, 2, 1]
+  exposure: false         # per-image affine colour compensation
+  seed: 0
+  threads: 0              # kernel threads; 0 = all cores
+
+run:
+  log_every: 50           # print progress every N steps; 0 = never
+  checkpoint_every: 500   # write a checkpoint every N steps; 0 = never
+  quiet: false
+
+rerun:
+  enabled: true           # log to a rerun recording
+  every: 50               # log every N steps
+  images: 3               # how many images to log renders of
+  image_max_px: 256       # longest side of the logged images

@@ -1,0 +1,22 @@
+# Camera-recovery experiment on the fox scene: perturb the COLMAP cameras with `noise`, refine,
+# and measure how much of the perturbation each variant recovers, over `seeds`.
+# Relative paths are resolved against this file's folder (configs/experiments/).
+name: fox
+base: ../default.yaml     # run config the variants' overrides apply to
+out: ../../out/experiments/fox
+
+scenes:
+  - name: fox
+    model: ../../../shared/data/fox/sparse/0
+    images: ../../../shared/data/fox/images
+
+noise:
+  - {rot_deg: 1.0, trans: 0.01, focal: 0.03, pp: 10}
+
+seeds: [0, 1, 2]
+
+variants:
+  - name: default
+    set: []
+  - name: poses-only
+    set: [cameras.focal=false, cameras.principal_point=false]

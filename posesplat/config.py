@@ -1,0 +1,739 @@
+"""Typed, validated configuration for ``refine-cameras`` and for experiments.
+
+A run config is a `Config` of six sections (``data``, ``splats``, ``cameras``, ``optim``, ``run``,
+``rerun``), each a dataclass whose fields are the YAML keys. ``configs/default.yaml`` lists every key
+with its default and meaning. A YAML file may give any subset of the keys: it is merged over the
+defaults.
+
+Strictness (the same for files, ``--set`` overrides and experiment files):
+
+* an unknown key anywhere is an error naming its dotted path, e.g.
+  ``unknown config key 'optim.stepz' in configs/x.yaml (did you mean 'optim.steps'?)``;
+* a value of the wrong type names the key, the expected and the got type, e.g.
+  ``config key 'optim.steps' expects int, got str ('abc') in configs/x.yaml``. ``bool`` is never
+  taken for a number, and a float is never taken for an int; an int is taken for a float, and so
+  is a string that is a plain decimal number (PyYAML reads ``5e-3`` as a string, YAML 1.2 as a
+  float);
+* ranges are checked, e.g. ``config key 'optim.steps' must be > 0, got 0 in configs/x.yaml``.
+
+All errors are `ConfigError`, a `ValueError` (and a `posesplat.errors.InputError`, so the command
+line prints it and exits with status 2) whose message is one line naming the file or the ``--set``
+item it is about.
+
+Coarse to fine (``optim.coarse_to_fine``, ``optim.coarse_to_fine_switch``): the factors are relative
+to ``data.downscale`` (factor 2 with downscale 4 renders at 1/8 of full resolution). With
+``coarse_to_fine_switch: []`` (the default) the steps are split into equal parts, one per factor
+(level ``i`` of ``n`` starts at step ``i * steps // n``); otherwise ``coarse_to_fine_switch`` gives
+the steps at which each next level starts: ``len(coarse_to_fine) - 1`` strictly increasing steps in
+``(0, steps)``. ``OptimConfig.pyramid_levels()`` / ``pyramid_factor(step)`` and
+``Config.downscale_at(step)`` compute the schedule so that no caller re-derives it.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import math
+import os
+import re
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from .errors import InputError
+
+__all__ = [
+    "ConfigError",
+    "DataConfig",
+    "SplatsConfig",
+    "CamerasConfig",
+    "OptimConfig",
+    "RunConfig",
+    "RerunConfig",
+    "Config",
+    "SceneSpec",
+    "NoiseSpec",
+    "VariantSpec",
+    "ExperimentConfig",
+    "load_config",
+    "config_from_dict",
+    "apply_overrides",
+    "to_dict",
+    "dump_yaml",
+    "load_experiment",
+    "DEFAULT_CONFIG_PATH",
+]
+
+#: ``configs/default.yaml`` of this source tree (the default ``base`` of an experiment).
+DEFAULT_CONFIG_PATH = str(Path(__file__).resolve().parent.parent / "configs" / "default.yaml")
+
+
+class ConfigError(InputError, ValueError):
+    """An invalid configuration. The message is one line and names the file or ``--set`` item.
+
+    ``.key`` is the dotted key it is about (or None) and ``.source`` the file / ``--set`` item (or
+    None).
+    """
+
+    def __init__(self, message: str, *, key: str | None = None, source: str | None = None):
+        super().__init__(message)
+        self.key = key
+        self.source = source
+        self.path = source
+
+
+# ------------------------------------------------------------------------------------------------
+# Schema
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class DataConfig:
+    downscale: float = 4.0  # images are rendered at 1/downscale of full resolution
+    cache_mb: int = 1024  # bound of the decoded-image cache
+    max_images: int = 0  # 0 = all
+
+    def _check(self, c: _Checker) -> None:
+        c.at_least("downscale", 1.0)
+        c.at_least("cache_mb", 0)
+        c.at_least("max_images", 0)
+
+
+@dataclass
+class SplatsConfig:
+    sh_degree: int = 3
+    sh_every: int = 400  # raise the active SH degree every N steps
+    init_opacity: float = 0.1
+    knn: int = 3
+    strategy: Literal["3dgs", "mcmc", "none"] = "3dgs"
+    densify_from: int = 200
+    densify_until: int = 1500
+    densify_every: int = 100
+    grad_threshold_px: float = 0.2
+    prune_opacity: float = 0.005
+    max_gaussians: int = 150000
+    opacity_reset_every: int = 0  # 0 = never
+    lr_means: float = 1.6e-4
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    lr_opacity: float = 5e-2
+    lr_sh0: float = 2.5e-3
+    lr_shN: float = 1.25e-4
+
+    def _check(self, c: _Checker) -> None:
+        c.between("sh_degree", 0, 3)
+        c.greater("sh_every", 0)
+        c.open_interval("init_opacity", 0.0, 1.0)
+        c.greater("knn", 0)
+        c.at_least("densify_from", 0)
+        c.at_least("densify_until", 0)
+        c.greater("densify_every", 0)
+        if self.densify_until < self.densify_from:
+            c.fail(
+                "densify_until",
+                f"must be >= splats.densify_from ({self.densify_from}), got {self.densify_until}",
+            )
+        c.greater("grad_threshold_px", 0.0)
+        c.between("prune_opacity", 0.0, 1.0, hi_open=True)
+        c.greater("max_gaussians", 0)
+        c.at_least("opacity_reset_every", 0)
+        for name in ("lr_means", "lr_scales", "lr_quats", "lr_opacity", "lr_sh0", "lr_shN"):
+            c.at_least(name, 0.0)
+
+
+@dataclass
+class CamerasConfig:
+    poses: bool = True
+    focal: bool = True
+    principal_point: bool = True
+    tie_fx_fy: bool = False
+    fixed_images: list[str] = field(default_factory=list)  # image names held fixed
+    fixed_cameras: list[int] = field(default_factory=list)  # COLMAP camera ids held fixed
+    warmup: int = 300  # splat-only steps before the cameras move
+    lr_pose: float = 1e-3  # per conditioned unit
+    lr_focal: float = 5e-4
+    lr_pp: float = 5e-4
+    condition: bool = True  # scale steps so a unit step moves points ~1 px for every parameter
+    lr_decay: float = 0.1  # final lr / initial lr (exponential schedule), all groups
+
+    def _check(self, c: _Checker) -> None:
+        for i, name in enumerate(self.fixed_images):
+            if not name:
+                c.fail(f"fixed_images[{i}]", "must be a non-empty image name")
+        c.unique("fixed_images")
+        for i, cam in enumerate(self.fixed_cameras):
+            if cam < 1:
+                c.fail(f"fixed_cameras[{i}]", f"must be a COLMAP camera id >= 1, got {cam}")
+        c.unique("fixed_cameras")
+        c.at_least("warmup", 0)
+        for name in ("lr_pose", "lr_focal", "lr_pp"):
+            c.at_least(name, 0.0)
+        c.between("lr_decay", 0.0, 1.0, lo_open=True)
+
+    @property
+    def any_refined(self) -> bool:
+        """Whether any camera parameter moves at all."""
+        return self.poses or self.focal or self.principal_point
+
+
+@dataclass
+class OptimConfig:
+    steps: int = 2000
+    batch: int = 1
+    l1_weight: float = 0.8
+    ssim_weight: float = 0.2
+    # pyramid factors relative to data.downscale (non-increasing); see the module docstring
+    coarse_to_fine: list[int] = field(default_factory=lambda: [4, 2, 1])
+    # [] = equal parts of the steps; else the steps at which each next level starts
+    coarse_to_fine_switch: list[int] = field(default_factory=list)
+    exposure: bool = False  # per-image affine colour compensation
+    seed: int = 0
+    threads: int = 0  # 0 = all cores
+
+    def _check(self, c: _Checker) -> None:
+        c.greater("steps", 0)
+        c.greater("batch", 0)
+        c.at_least("l1_weight", 0.0)
+        c.between("ssim_weight", 0.0, 1.0)
+        if self.l1_weight + self.ssim_weight <= 0:
+            c.fail("l1_weight", "and optim.ssim_weight must not both be 0")
+        if not self.coarse_to_fine:
+            c.fail("coarse_to_fine", "must list at least one factor (use [1] for no pyramid)")
+        for i, f in enumerate(self.coarse_to_fine):
+            if f < 1:
+                c.fail(f"coarse_to_fine[{i}]", f"must be >= 1, got {f}")
+            if i and f > self.coarse_to_fine[i - 1]:
+                c.fail("coarse_to_fine", f"must be non-increasing (coarse to fine), got {self.coarse_to_fine}")
+        sw = self.coarse_to_fine_switch
+        if sw:
+            if len(sw) != len(self.coarse_to_fine) - 1:
+                c.fail(
+                    "coarse_to_fine_switch",
+                    f"must give {len(self.coarse_to_fine) - 1} step(s), one per level after the first "
+                    f"of optim.coarse_to_fine {self.coarse_to_fine}, got {sw}",
+                )
+            prev = 0
+            for i, s in enumerate(sw):
+                if not (prev < s < self.steps):
+                    c.fail(
+                        f"coarse_to_fine_switch[{i}]",
+                        f"must be strictly increasing steps in (0, optim.steps={self.steps}), got {sw}",
+                    )
+                prev = s
+        c.at_least("seed", 0)
+        c.at_least("threads", 0)
+
+    def pyramid_levels(self) -> list[tuple[int, int]]:
+        """``[(start_step, factor), ...]`` in order; the first starts at step 0."""
+        n = len(self.coarse_to_fine)
+        if self.coarse_to_fine_switch:
+            starts = [0, *self.coarse_to_fine_switch]
+        else:
+            starts = [i * self.steps // n for i in range(n)]
+        return list(zip(starts, self.coarse_to_fine))
+
+    def pyramid_factor(self, step: int) -> int:
+        """The pyramid factor (relative to ``data.downscale``) in use at ``step`` (0-based)."""
+        factor = self.coarse_to_fine[0]
+        for start, f in self.pyramid_levels():
+            if step >= start:
+                factor = f
+        return factor
+
+
+@dataclass
+class RunConfig:
+    log_every: int = 50  # 0 = never
+    checkpoint_every: int = 500  # 0 = never
+    quiet: bool = False
+
+    def _check(self, c: _Checker) -> None:
+        c.at_least("log_every", 0)
+        c.at_least("checkpoint_every", 0)
+
+
+@dataclass
+class RerunConfig:
+    enabled: bool = True
+    every: int = 50
+    images: int = 3
+    image_max_px: int = 256
+
+    def _check(self, c: _Checker) -> None:
+        c.greater("every", 0)
+        c.at_least("images", 0)
+        c.at_least("image_max_px", 8)
+
+
+@dataclass
+class Config:
+    data: DataConfig = field(default_factory=DataConfig)
+    splats: SplatsConfig = field(default_factory=SplatsConfig)
+    cameras: CamerasConfig = field(default_factory=CamerasConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    rerun: RerunConfig = field(default_factory=RerunConfig)
+
+    def validate(self, source: str | None = None) -> Config:
+        """Check types and ranges; raise `ConfigError` (naming ``source`` if given). Returns self."""
+        _check_types(self, "", source)
+        for f in dataclasses.fields(self):
+            section = getattr(self, f.name)
+            section._check(_Checker(section, f.name, source))
+        return self
+
+    def downscale_at(self, step: int) -> float:
+        """The total downscale (``data.downscale`` times the pyramid factor) in use at ``step``."""
+        return self.data.downscale * self.optim.pyramid_factor(step)
+
+
+# ------------------------------------------------------------------------------------------------
+# Experiments
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class SceneSpec:
+    name: str
+    model: str  # COLMAP model folder (resolved to an absolute path when loaded from a file)
+    images: str  # image folder (likewise)
+
+
+@dataclass
+class NoiseSpec:
+    rot_deg: float = 0.0  # rotation noise, degrees
+    trans: float = 0.0  # translation noise, scene units
+    focal: float = 0.0  # relative focal noise (0.03 = 3 %)
+    pp: float = 0.0  # principal-point noise, pixels
+
+
+@dataclass
+class VariantSpec:
+    name: str
+    set: list[str] = field(default_factory=list)  # overrides applied on top of the base config
+
+
+@dataclass
+class ExperimentConfig:
+    name: str
+    scenes: list[SceneSpec]
+    out: str  # output folder (resolved like the scene paths)
+    noise: list[NoiseSpec] = field(default_factory=lambda: [NoiseSpec()])
+    seeds: list[int] = field(default_factory=lambda: [0])
+    variants: list[VariantSpec] = field(default_factory=lambda: [VariantSpec("default")])
+    base: str = DEFAULT_CONFIG_PATH  # run config the variants apply their overrides to
+
+    def validate(self, source: str | None = None) -> ExperimentConfig:
+        """Check types, ranges and every variant's overrides against ``base``. Returns self."""
+        _check_types(self, "", source)
+        c = _Checker(self, "", source)
+        if not self.name:
+            c.fail("name", "must be a non-empty string")
+        if not self.scenes:
+            c.fail("scenes", "must list at least one scene")
+        for i, s in enumerate(self.scenes):
+            for key in ("name", "model", "images"):
+                if not getattr(s, key):
+                    c.fail(f"scenes[{i}].{key}", "must be a non-empty string")
+        c.unique_names("scenes", [s.name for s in self.scenes])
+        if not self.noise:
+            c.fail("noise", "must list at least one noise level")
+        for i, n in enumerate(self.noise):
+            for key in ("rot_deg", "trans", "focal", "pp"):
+                _Checker(n, f"noise[{i}]", source).at_least(key, 0.0)
+        if not self.seeds:
+            c.fail("seeds", "must list at least one seed")
+        for i, s in enumerate(self.seeds):
+            if s < 0:
+                c.fail(f"seeds[{i}]", f"must be >= 0, got {s}")
+        c.unique("seeds")
+        if not self.variants:
+            c.fail("variants", "must list at least one variant")
+        for i, v in enumerate(self.variants):
+            if not v.name:
+                c.fail(f"variants[{i}].name", "must be a non-empty string")
+        c.unique_names("variants", [v.name for v in self.variants])
+        if not self.out:
+            c.fail("out", "must be a non-empty path")
+        if not self.base:
+            c.fail("base", "must be a non-empty path")
+        base = self.base_config(source)
+        for i, v in enumerate(self.variants):
+            self._variant_config(base, i, source)
+        return self
+
+    def base_config(self, source: str | None = None) -> Config:
+        """The base run config (built-in defaults if ``base`` is the shipped default.yaml and that
+        file is absent, as in an installed, non-editable package)."""
+        if self.base == DEFAULT_CONFIG_PATH and not os.path.exists(self.base):
+            return Config()
+        try:
+            return load_config(self.base)
+        except ConfigError as e:
+            where = f" (experiment 'base' of {source})" if source else ""
+            raise ConfigError(f"{e}{where}", key=e.key, source=e.source) from None
+
+    def variant_config(self, name: str) -> Config:
+        """The run config of variant ``name``: ``base`` with the variant's ``set`` applied."""
+        for i, v in enumerate(self.variants):
+            if v.name == name:
+                return self._variant_config(self.base_config(), i, None)
+        raise KeyError(f"no variant {name!r} in experiment {self.name!r}")
+
+    def _variant_config(self, base: Config, i: int, source: str | None) -> Config:
+        v = self.variants[i]
+        cfg = base
+        for j, item in enumerate(v.set):
+            where = f"variants[{i}].set[{j}] {item!r}" + (f" of {source}" if source else "")
+            cfg = _apply_one(cfg, item, where)
+        return cfg
+
+
+# ------------------------------------------------------------------------------------------------
+# Loading, overriding, dumping
+# ------------------------------------------------------------------------------------------------
+
+
+def load_config(path: str | os.PathLike | None) -> Config:
+    """Load a run config from YAML, merged over the defaults; ``None`` gives the defaults."""
+    if path is None:
+        return Config().validate()
+    source = os.fspath(path)
+    data = _read_yaml(source)
+    return config_from_dict(data, source)
+
+
+def config_from_dict(data: Any, source: str | None = None) -> Config:
+    """A validated `Config` from a (partial) mapping of sections, merged over the defaults."""
+    if data is None:
+        data = {}
+    merged = _merge(to_dict(Config()), data, Config, "", source)
+    return _build(Config, merged, "", source).validate(source)
+
+
+def apply_overrides(cfg: Config, overrides: typing.Iterable[str]) -> Config:
+    """Apply ``--set`` items (``"section.key=value"``, value parsed with ``yaml.safe_load``).
+
+    Returns a new validated `Config` (``cfg`` is not changed). ``"section={key: value, ...}"``
+    merges several keys of a section at once. Errors name the item: ``... in --set optim.steps=x``.
+    """
+    if isinstance(overrides, str):
+        overrides = [overrides]
+    for item in overrides:
+        cfg = _apply_one(cfg, item, f"--set {item}")
+    return cfg
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A plain nested dict (lists, str, int, float, bool) of a config dataclass."""
+    return dataclasses.asdict(cfg)
+
+
+def dump_yaml(cfg: Any, path: str | os.PathLike) -> None:
+    """Write the resolved config (every key) as YAML; `load_config` reads it back to an equal one."""
+    path = Path(path)
+    if path.parent and not path.parent.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+    text = yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None)
+    path.write_text("# resolved posesplat config\n" + text, encoding="utf-8")
+
+
+def load_experiment(path: str | os.PathLike) -> ExperimentConfig:
+    """Load an experiment YAML; relative paths in it are resolved against the YAML's folder."""
+    source = os.fspath(path)
+    data = _read_yaml(source)
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"an experiment config must be a mapping, got {_tname(data)} in {source}", source=source
+        )
+    folder = os.path.dirname(os.path.abspath(source))
+    _reject_unknown(data, ExperimentConfig, "", source)
+    for req in ("name", "scenes", "out"):
+        if req not in data:
+            raise ConfigError(f"missing config key '{req}' in {source}", key=req, source=source)
+    exp = _build(ExperimentConfig, data, "", source)
+
+    def resolve(p: str) -> str:
+        p = os.path.expanduser(p)
+        return os.path.normpath(p if os.path.isabs(p) else os.path.join(folder, p))
+
+    for s in exp.scenes:
+        s.model = resolve(s.model) if s.model else s.model
+        s.images = resolve(s.images) if s.images else s.images
+    exp.out = resolve(exp.out) if exp.out else exp.out
+    if "base" in data and exp.base:
+        exp.base = resolve(exp.base)
+    return exp.validate(source)
+
+
+# ------------------------------------------------------------------------------------------------
+# Internals
+# ------------------------------------------------------------------------------------------------
+
+_NUMBER_RE = re.compile(r"^[-+]?(?:\d[\d_]*\.?[\d_]*|\.\d[\d_]*)(?:[eE][-+]?\d+)?$")
+
+
+def _suffix(source: str | None) -> str:
+    return f" in {source}" if source else ""
+
+
+def _tname(value: Any) -> str:
+    if value is None:
+        return "null"
+    return {dict: "mapping", list: "list"}.get(type(value), type(value).__name__)
+
+
+def _short(value: Any) -> str:
+    text = " ".join(repr(value).split())
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _read_yaml(source: str) -> Any:
+    try:
+        with open(source, encoding="utf-8") as fh:
+            text = fh.read()
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {source}: {e.strerror or e}", source=source) from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(e, "problem", None) or str(e)
+        raise ConfigError(f"invalid YAML in {source}{where}: {problem}", source=source) from None
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _dotted(prefix: str, key: str) -> str:
+    return f"{prefix}.{key}" if prefix else key
+
+
+def _unknown(key: Any, prefix: str, valid: typing.Iterable[str], source: str | None) -> ConfigError:
+    dotted = _dotted(prefix, str(key))
+    close = difflib.get_close_matches(str(key), list(valid), n=1)
+    hint = f" (did you mean '{_dotted(prefix, close[0])}'?)" if close else ""
+    return ConfigError(f"unknown config key '{dotted}'{_suffix(source)}{hint}", key=dotted, source=source)
+
+
+def _reject_unknown(data: dict, cls: type, prefix: str, source: str | None) -> None:
+    names = [f.name for f in dataclasses.fields(cls)]
+    for key in data:
+        if key not in names:
+            raise _unknown(key, prefix, names, source)
+
+
+def _merge(base: dict, data: Any, cls: type, prefix: str, source: str | None) -> dict:
+    """``data`` merged over ``base`` (a `to_dict` of ``cls``), nested sections merged key by key."""
+    if not isinstance(data, dict):
+        what = f"section '{prefix}'" if prefix else "a config"
+        raise ConfigError(
+            f"{what} must be a mapping, got {_tname(data)} ({_short(data)}){_suffix(source)}",
+            key=prefix or None,
+            source=source,
+        )
+    _reject_unknown(data, cls, prefix, source)
+    out = copy.deepcopy(base)
+    hints = _hints(cls)
+    for key, value in data.items():
+        tp = hints[key]
+        if dataclasses.is_dataclass(tp):
+            if value is None:  # an empty section (`data:` with nothing under it)
+                continue
+            out[key] = _merge(base[key], value, tp, _dotted(prefix, key), source)
+        else:
+            out[key] = value
+    return out
+
+
+def _build(cls: type, data: dict, prefix: str, source: str | None) -> Any:
+    """Instantiate dataclass ``cls`` from a mapping, converting and type-checking each value."""
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"config key '{prefix}' expects a mapping, got {_tname(data)} ({_short(data)}){_suffix(source)}",
+            key=prefix,
+            source=source,
+        )
+    _reject_unknown(data, cls, prefix, source)
+    hints = _hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                dotted = _dotted(prefix, f.name)
+                raise ConfigError(f"missing config key '{dotted}'{_suffix(source)}", key=dotted, source=source)
+            continue
+        kwargs[f.name] = _convert(data[f.name], hints[f.name], _dotted(prefix, f.name), source)
+    return cls(**kwargs)
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin is list:
+        return f"list[{_type_name(typing.get_args(tp)[0])}]"
+    if dataclasses.is_dataclass(tp):
+        return "mapping"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _type_error(key: str, tp: Any, value: Any, source: str | None) -> ConfigError:
+    return ConfigError(
+        f"config key '{key}' expects {_type_name(tp)}, got {_tname(value)} ({_short(value)}){_suffix(source)}",
+        key=key,
+        source=source,
+    )
+
+
+def _convert(value: Any, tp: Any, key: str, source: str | None) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, key, source)
+    if origin is list:
+        if not isinstance(value, list):
+            raise _type_error(key, tp, value, source)
+        (inner,) = typing.get_args(tp)
+        return [_convert(v, inner, f"{key}[{i}]", source) for i, v in enumerate(value)]
+    if origin is Literal:
+        if not isinstance(value, str) or value not in typing.get_args(tp):
+            raise ConfigError(
+                f"config key '{key}' must be {_type_name(tp)}, got {_short(value)}{_suffix(source)}",
+                key=key,
+                source=source,
+            )
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise _type_error(key, tp, value, source)
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _type_error(key, tp, value, source)
+        return value
+    if tp is float:
+        if isinstance(value, str) and _NUMBER_RE.match(value.strip()):
+            value = float(value.strip().replace("_", ""))
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _type_error(key, tp, value, source)
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"config key '{key}' must be finite, got {value}{_suffix(source)}", key=key, source=source)
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise _type_error(key, tp, value, source)
+        return value
+    raise TypeError(f"unsupported config type {tp!r} for {key}")  # a bug in the schema
+
+
+def _check_types(obj: Any, prefix: str, source: str | None) -> None:
+    """Type-check an already-built dataclass tree (for configs made or edited in code)."""
+    hints = _hints(type(obj))
+    for f in dataclasses.fields(obj):
+        key = _dotted(prefix, f.name)
+        tp = hints[f.name]
+        value = getattr(obj, f.name)
+        _check_value(value, tp, key, source)
+
+
+def _check_value(value: Any, tp: Any, key: str, source: str | None) -> None:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, tp):
+            raise _type_error(key, tp, value, source)
+        _check_types(value, key, source)
+    elif origin is list:
+        if not isinstance(value, list):
+            raise _type_error(key, tp, value, source)
+        (inner,) = typing.get_args(tp)
+        for i, v in enumerate(value):
+            _check_value(v, inner, f"{key}[{i}]", source)
+    elif tp is float:
+        # ints are fine for floats here (Config(data=DataConfig(downscale=2)) in code)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _type_error(key, tp, value, source)
+        if not math.isfinite(value):
+            raise ConfigError(f"config key '{key}' must be finite, got {value}{_suffix(source)}", key=key, source=source)
+    else:
+        _convert(value, tp, key, source)
+
+
+class _Checker:
+    """Range checks on one section; errors name ``<prefix>.<key>`` and the source."""
+
+    def __init__(self, obj: Any, prefix: str, source: str | None):
+        self.obj, self.prefix, self.source = obj, prefix, source
+
+    def fail(self, key: str, problem: str) -> typing.NoReturn:
+        dotted = _dotted(self.prefix, key)
+        raise ConfigError(f"config key '{dotted}' {problem}{_suffix(self.source)}", key=dotted, source=self.source)
+
+    def _v(self, key: str) -> Any:
+        return getattr(self.obj, key)
+
+    def greater(self, key: str, lo: float) -> None:
+        if not self._v(key) > lo:
+            self.fail(key, f"must be > {lo}, got {self._v(key)}")
+
+    def at_least(self, key: str, lo: float) -> None:
+        if not self._v(key) >= lo:
+            self.fail(key, f"must be >= {lo}, got {self._v(key)}")
+
+    def between(self, key: str, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> None:
+        v = self._v(key)
+        ok = (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+        if not ok:
+            lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
+            self.fail(key, f"must be in {lb}{lo}, {hi}{rb}, got {v}")
+
+    def open_interval(self, key: str, lo: float, hi: float) -> None:
+        self.between(key, lo, hi, lo_open=True, hi_open=True)
+
+    def unique(self, key: str) -> None:
+        self.unique_names(key, self._v(key))
+
+    def unique_names(self, key: str, values: list) -> None:
+        seen = set()
+        for v in values:
+            if v in seen:
+                self.fail(key, f"lists {v!r} twice")
+            seen.add(v)
+
+
+def _apply_one(cfg: Config, item: str, where: str) -> Config:
+    if not isinstance(item, str) or "=" not in item:
+        raise ConfigError(f"an override must be 'section.key=value'{_suffix(where)}", source=where)
+    key, _, text = item.partition("=")
+    key = key.strip()
+    try:
+        value = yaml.safe_load(text) if text.strip() else None
+    except yaml.YAMLError as e:
+        problem = " ".join(str(getattr(e, "problem", None) or e).split())
+        raise ConfigError(f"cannot parse the value of '{key}' ({problem}){_suffix(where)}", key=key, source=where) from None
+    parts = key.split(".") if key else [""]
+    if any(not p for p in parts):
+        raise ConfigError(f"an override must be 'section.key=value', got key {key!r}{_suffix(where)}", source=where)
+    # nest the value as a partial config, e.g. {"optim": {"steps": 500}}; unknown keys are caught
+    # by the merge with the dotted path
+    partial: Any = value
+    for p in reversed(parts):
+        partial = {p: partial}
+    if len(parts) == 1 and not isinstance(value, dict):
+        names = [f.name for f in dataclasses.fields(Config)]
+        if parts[0] not in names:
+            raise _unknown(parts[0], "", names, where)
+        raise ConfigError(
+            f"config key '{key}' is a section: set 'section.key=value' or '{key}={{key: value}}'{_suffix(where)}",
+            key=key,
+            source=where,
+        )
+    return config_from_dict(_merge(to_dict(cfg), partial, Config, "", where), where)
