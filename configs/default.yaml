@@ -16,7 +16,7 @@ splats:
   densify_from: 200       # first step that densifies
   densify_until: 1500     # last step that densifies (>= densify_from)
   densify_every: 100      # densify every N steps
-  grad_threshold_px: 0.2  # split/clone Gaussians whose mean 2D-mean gradient exceeds this (pixels)
+  grad_threshold_ndc: 0.0002  # densify where the mean 2D-mean gradient exceeds this (3DGS NDC units)
   prune_opacity: 0.005    # prune Gaussians fainter than this
   max_gaussians: 150000   # upper bound on the number of Gaussians
   opacity_reset_every: 0  # reset opacities every N steps; 0 = never
@@ -35,9 +35,9 @@ cameras:
   fixed_images: []        # image names held fixed (e.g. [0001.jpg]); gauge anchors
   fixed_cameras: []       # COLMAP camera ids whose intrinsics are held fixed
   warmup: 300             # splat-only steps before the cameras move
-  lr_pose: 1.0e-3         # learning rates per conditioned unit (see `condition`)
-  lr_focal: 5.0e-4
-  lr_pp: 5.0e-4
+  lr_pose: 0.05           # Adam steps; with `condition`, in pixels a step moves the points
+  lr_focal: 0.05
+  lr_pp: 0.05
   condition: true         # scale steps so a unit step moves points ~1 px for every parameter
   lr_decay: 0.1           # final lr / initial lr of the exponential schedule, all groups, in (0, 1]
 

@@ -148,6 +148,11 @@ class CameraParams(torch.nn.Module):
         self.camera_ids = list(camera_ids) if camera_ids is not None else list(range(c))
         self.image_names = list(image_names) if image_names is not None else [str(i) for i in self.image_ids]
 
+        # Parameter units (preconditioning): the delta applied is parameter * unit, so that an
+        # optimiser step of the same size moves projected points by similar pixels in every group.
+        self.register_buffer("pose_unit", torch.ones(6, dtype=torch.float64))
+        self.register_buffer("focal_unit", torch.ones(2, dtype=torch.float64))
+        self.register_buffer("pp_unit", torch.ones(2, dtype=torch.float64))
         self.pose_delta = torch.nn.Parameter(torch.zeros(n, 6, dtype=torch.float64))  # (rho, theta)
         self.log_focal_delta = torch.nn.Parameter(torch.zeros(c, 2, dtype=torch.float64))
         self.pp_delta = torch.nn.Parameter(torch.zeros(c, 2, dtype=torch.float64))  # in units of (W, H)
@@ -192,6 +197,14 @@ class CameraParams(torch.nn.Module):
         if pp is not None:
             self.pp_delta.requires_grad_(bool(pp))
 
+    def set_units(self, pose=None, focal=None, pp=None) -> None:
+        """Units of the parameters: pose [6] (rho, theta), focal [2] (log fx, log fy), pp [2]
+        (fractions of W, H); the delta applied is parameter * unit. Changes what the current
+        parameters mean, so set them before optimising."""
+        for buf, val in ((self.pose_unit, pose), (self.focal_unit, focal), (self.pp_unit, pp)):
+            if val is not None:
+                buf.copy_(torch.as_tensor(val, dtype=torch.float64).reshape(buf.shape))
+
     def set_fixed_images(self, fixed) -> None:
         """Hold these image indices (or [N] bool mask) at their input pose; the others are free."""
         self.pose_free.copy_((~_as_index_mask(self.num_images, fixed, "fixed_images")).to(torch.float64)[:, None])
@@ -207,7 +220,7 @@ class CameraParams(torch.nn.Module):
 
     # --- outputs --------------------------------------------------------------------------
     def _delta(self, index) -> torch.Tensor:
-        return self.pose_delta[index] * self.pose_free[index]
+        return self.pose_delta[index] * self.pose_unit * self.pose_free[index]
 
     def forward(self, image_index: int, downscale: float = 1.0, size: Sequence[int] | None = None):
         """(viewmat [4,4], intrinsics [4]) of image ``image_index``, as :meth:`viewmat` and
@@ -220,13 +233,13 @@ class CameraParams(torch.nn.Module):
 
     def viewmats(self) -> torch.Tensor:
         """[N,4,4] float64 refined T_cw of all images."""
-        return se3_exp(self.pose_delta * self.pose_free) @ self.viewmats0
+        return se3_exp(self.pose_delta * self.pose_unit * self.pose_free) @ self.viewmats0
 
     def camera_intrinsics(self) -> torch.Tensor:
         """[C,4] float64 refined (fx, fy, cx, cy) of all cameras at FULL resolution."""
-        lf = self.log_focal_delta * self.intr_free
+        lf = self.log_focal_delta * self.focal_unit * self.intr_free
         lf = torch.where(self.tie_focal[:, None], lf[:, :1].expand(-1, 2), lf)
-        pp = self.pp_delta * self.intr_free
+        pp = self.pp_delta * self.pp_unit * self.intr_free
         f = self.intrinsics0[:, :2] * torch.exp(lf)
         c = self.intrinsics0[:, 2:] + pp * self.sizes
         return torch.cat([f, c], dim=-1)
@@ -268,7 +281,7 @@ class CameraParams(torch.nn.Module):
         translation, camera frame, scene units) and ``center_shift`` (distance the camera centre
         moved, scene units).
         """
-        D = se3_exp(self.pose_delta * self.pose_free)
+        D = se3_exp(self.pose_delta * self.pose_unit * self.pose_free)
         V0 = self.viewmats0
         V1 = D @ V0
         c0 = -(V0[:, :3, :3].transpose(1, 2) @ V0[:, :3, 3:])[..., 0]

@@ -113,7 +113,7 @@ class SplatsConfig:
     densify_from: int = 200
     densify_until: int = 1500
     densify_every: int = 100
-    grad_threshold_px: float = 0.2
+    grad_threshold_ndc: float = 0.0002  # 3DGS units: |d loss / d mean2d| per NDC unit
     prune_opacity: float = 0.005
     max_gaussians: int = 150000
     opacity_reset_every: int = 0  # 0 = never
@@ -137,7 +137,7 @@ class SplatsConfig:
                 "densify_until",
                 f"must be >= splats.densify_from ({self.densify_from}), got {self.densify_until}",
             )
-        c.greater("grad_threshold_px", 0.0)
+        c.greater("grad_threshold_ndc", 0.0)
         c.between("prune_opacity", 0.0, 1.0, hi_open=True)
         c.greater("max_gaussians", 0)
         c.at_least("opacity_reset_every", 0)
@@ -154,9 +154,9 @@ class CamerasConfig:
     fixed_images: list[str] = field(default_factory=list)  # image names held fixed
     fixed_cameras: list[int] = field(default_factory=list)  # COLMAP camera ids held fixed
     warmup: int = 300  # splat-only steps before the cameras move
-    lr_pose: float = 1e-3  # per conditioned unit
-    lr_focal: float = 5e-4
-    lr_pp: float = 5e-4
+    lr_pose: float = 0.05  # Adam step; with condition=true, in pixels of point motion
+    lr_focal: float = 0.05
+    lr_pp: float = 0.05
     condition: bool = True  # scale steps so a unit step moves points ~1 px for every parameter
     lr_decay: float = 0.1  # final lr / initial lr (exponential schedule), all groups
 

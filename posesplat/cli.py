@@ -1,0 +1,328 @@
+"""The ``refine-cameras`` command line.
+
+    refine-cameras MODEL --images IMAGES --out OUT [--config C] [--set key=value ...]
+    refine-cameras --demo [--out OUT]
+    refine-cameras perturb MODEL --out NOISY --rot-deg R --trans T --focal F --pp P --seed S
+    refine-cameras eval PRED REF [--json J] [--md M] [--plot P]
+    refine-cameras experiment configs/experiments/NAME.yaml
+    refine-cameras view OUT
+
+Bad input gives one line on stderr naming the file and the problem, and exit status 2
+(``--debug`` shows the traceback instead).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+from .errors import InputError
+
+SUBCOMMANDS = ("perturb", "eval", "experiment", "view")
+
+# The demo scene is small (240x180 photos): render it at full size, in fewer steps.
+DEMO_OVERRIDES = [
+    "data.downscale=1", "optim.steps=900", "optim.coarse_to_fine=[2,1]", "cameras.warmup=150",
+    "splats.sh_degree=1", "splats.densify_from=100", "splats.densify_until=600",
+    "splats.max_gaussians=40000", "run.checkpoint_every=0",
+]
+
+
+class _Fail(Exception):
+    """An error already worded for the user (exit 2)."""
+
+
+def _refine_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="refine-cameras",
+        description="Refine a COLMAP model's poses and intrinsics (fx, fy, cx, cy) photometrically "
+                    "with Gaussian splatting. Subcommands: " + ", ".join(SUBCOMMANDS) + ".")
+    p.add_argument("model", nargs="?", help="COLMAP model folder (sparse/0), binary or text")
+    p.add_argument("--images", help="folder of the model's images")
+    p.add_argument("--out", help="output folder (must not hold a run already)")
+    p.add_argument("--config", help="YAML config (default: the built-in defaults, configs/default.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value, e.g. --set optim.steps=500 (repeatable)")
+    p.add_argument("--demo", action="store_true", help="run on the embedded demo scene")
+    p.add_argument("--seed", type=int, help="random seed (optim.seed)")
+    p.add_argument("--threads", type=int, help="kernel threads (optim.threads; 0 = all cores)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-rerun", action="store_true", help="do not write refine.rrd")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def _check_out(out: Path) -> Path:
+    """Fail early on an --out that holds something already or cannot be made/written."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(out, "already exists and is not empty (it holds a run, or something else); "
+                              "choose another --out")
+    parent = out.resolve().parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(out, f"cannot create the output folder ({e.strerror})") from None
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(out, "cannot write there (permission denied)")
+    return out
+
+
+def _staging(out: Path) -> Path:
+    """A temporary folder beside --out; the finished run is renamed into place."""
+    try:
+        return Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.resolve().parent))
+    except OSError as e:
+        raise InputError(out, f"cannot write there ({e.strerror})") from None
+
+
+def _publish(stage: Path, out: Path) -> None:
+    if out.exists():
+        out.rmdir()  # empty (checked): os.replace needs it gone or empty
+    os.replace(stage, out)
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=float))
+    os.replace(tmp, path)
+
+
+def _progress(cfg, quiet: bool):
+    if quiet or cfg.run.quiet:
+        return None, None
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.optim.steps, unit="step", dynamic_ncols=True, file=sys.stderr)
+
+    def update(info):
+        bar.update(1)
+        if info["step"] % 10 == 0 or info["step"] == cfg.optim.steps - 1:
+            bar.set_postfix(loss=f"{info['loss']:.4f}", psnr=f"{info.get('psnr', float('nan')):.2f}",
+                            n=info.get("gaussians", 0), refresh=False)
+
+    return update, bar
+
+
+def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False, rerun: bool = True,
+               reference: Optional[Path] = None) -> dict:
+    """Load, refine, write ``out/{sparse/0, splats.ply, report.json, config.yaml}``; returns the report."""
+    from .config import dump_yaml
+    from .gaussians import save_ply
+    from .refine import Refiner
+    from .scene import Scene, write_refined_model
+
+    t_start = time.perf_counter()
+    _check_out(out)
+    scene = Scene.load(model, images, downscale=cfg.data.downscale, cache_bytes=cfg.data.cache_mb << 20)
+    stage = _staging(out)
+    try:
+        update, bar = _progress(cfg, quiet)
+        refiner = Refiner(scene, cfg, progress=update)
+        result = refiner.run()
+        if bar is not None:
+            bar.close()
+        write_refined_model(scene, result.viewmats, result.intrinsics, stage / "sparse" / "0",
+                            fmt=scene.model_format)
+        save_ply(result.splats, stage / "splats.ply")
+        dump_yaml(cfg, stage / "config.yaml")
+        report = result.report
+        report["input"] = {"model": str(model), "images": str(images), "format": scene.model_format,
+                           "num_images": len(scene), "num_cameras": len(scene.cameras)}
+        if reference is not None:
+            from .metrics import pose_errors
+            from .scene import load_model
+
+            ref, _ = load_model(reference)
+            inp, _ = load_model(model)
+            outm, _ = load_model(stage / "sparse" / "0")
+            report["against_reference"] = {"reference": str(reference), "before": _summary(pose_errors(inp, ref)),
+                                           "after": _summary(pose_errors(outm, ref))}
+        report["time_s"]["total"] = time.perf_counter() - t_start
+        report["environment"] = {"python": platform.python_version(), "machine": platform.machine(),
+                                 "threads": cfg.optim.threads or os.cpu_count()}
+        _write_json(stage / "report.json", report)
+        _publish(stage, out)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    return report
+
+
+def _summary(errors: dict) -> dict:
+    keys = ("rotation_deg", "translation_rel", "focal_pct", "pp_px")
+    return {k: errors[k] for k in keys}
+
+
+def _print_comparison(report: dict) -> None:
+    ref = report.get("against_reference")
+    ph = report["photometric"]
+    lines = [f"PSNR {ph['before']['psnr']:.2f} dB (input cameras) -> {ph['after']['psnr']:.2f} dB (refined)"]
+    rp = report["reprojection_px"]
+    lines.append(f"track reprojection error {rp['before']['mean']:.3f} px -> {rp['after']['mean']:.3f} px")
+    if ref:
+        b, a = ref["before"], ref["after"]
+        lines.append("| error vs truth (median) | before | after |")
+        lines.append("| --- | --- | --- |")
+        for k, unit in (("rotation_deg", "deg"), ("translation_rel", "x scene size"), ("focal_pct", "%"),
+                        ("pp_px", "px")):
+            lines.append(f"| {k} ({unit}) | {b[k]['median']:.4g} | {a[k]['median']:.4g} |")
+    print("\n".join(lines))
+
+
+def main_refine(argv: Sequence[str]) -> int:
+    from .config import apply_overrides, load_config
+
+    p = _refine_parser()
+    a = p.parse_args(argv)
+    debug = a.debug
+    try:
+        overrides = list(a.overrides)
+        reference = None
+        if a.demo:
+            from .demo import make_demo
+
+            out = Path(a.out or "out/demo")
+            _check_out(out)
+            scene_dir = Path(tempfile.gettempdir()) / "posesplat-demo-scene"
+            if not (scene_dir / "sparse" / "0").is_dir():
+                print(f"building the demo scene in {scene_dir} ...", file=sys.stderr)
+                make_demo(scene_dir)
+            model, images, reference = scene_dir / "sparse" / "0", scene_dir / "images", scene_dir / "reference" / "0"
+            overrides = DEMO_OVERRIDES + overrides
+        else:
+            if not a.model or not a.images or not a.out:
+                p.error("MODEL, --images and --out are required (or --demo)")
+            model, images, out = Path(a.model), Path(a.images), Path(a.out)
+        if a.seed is not None:
+            overrides.append(f"optim.seed={a.seed}")
+        if a.threads is not None:
+            overrides.append(f"optim.threads={a.threads}")
+        cfg = apply_overrides(load_config(a.config), overrides)
+        report = run_refine(model, images, out, cfg, quiet=a.quiet, rerun=not a.no_rerun, reference=reference)
+        if not a.quiet:
+            _print_comparison(report)
+            print(f"wrote {out}/ (sparse/0, splats.ply, report.json, config.yaml) in "
+                  f"{report['time_s']['total']:.0f} s")
+        return 0
+    except KeyboardInterrupt:
+        print("refine-cameras: interrupted; no output was written", file=sys.stderr)
+        return 130
+    except Exception as e:  # worded errors exit 2; anything else is a bug: show it
+        if debug or not _is_user_error(e):
+            raise
+        print(f"refine-cameras: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _is_user_error(e: BaseException) -> bool:
+    from .refine import NumericalError
+
+    return isinstance(e, (InputError, NumericalError, _Fail))
+
+
+def main_perturb(argv: Sequence[str]) -> int:
+    from .metrics import perturb
+    from .scene import load_model
+
+    p = argparse.ArgumentParser(prog="refine-cameras perturb", description="Write a perturbed copy of a model.")
+    p.add_argument("model")
+    p.add_argument("--out", required=True)
+    p.add_argument("--rot-deg", type=float, default=0.0, help="rotation noise sigma (degrees)")
+    p.add_argument("--trans", type=float, default=0.0, help="centre noise sigma (fraction of the scene size)")
+    p.add_argument("--focal", type=float, default=0.0, help="focal factor - 1 (0.03 = +3%%)")
+    p.add_argument("--pp", type=float, default=0.0, help="principal point offset (pixels)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--debug", action="store_true")
+    a = p.parse_args(argv)
+    try:
+        rec, fmt = load_model(a.model)
+        noisy = perturb(rec, a.rot_deg, a.trans, a.focal, a.pp, a.seed)
+        write_model(noisy, Path(a.out), fmt)
+        return 0
+    except InputError as e:
+        if a.debug:
+            raise
+        print(f"refine-cameras perturb: error: {e}", file=sys.stderr)
+        return 2
+
+
+def write_model(rec, out: Path, fmt: str) -> None:
+    """Write a reconstruction atomically into an empty or new folder."""
+    _check_out(out)
+    stage = _staging(out)
+    try:
+        (rec.write_binary if fmt == "bin" else rec.write_text)(str(stage))
+        _publish(stage, out)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+
+
+def main_eval(argv: Sequence[str]) -> int:
+    from .metrics import pose_errors
+    from .scene import load_model
+
+    p = argparse.ArgumentParser(prog="refine-cameras eval",
+                                description="Pose and intrinsics errors of PRED against REF after a Sim(3) alignment.")
+    p.add_argument("pred")
+    p.add_argument("ref")
+    p.add_argument("--json", help="write the errors as JSON here")
+    p.add_argument("--md", help="write the markdown table here")
+    p.add_argument("--debug", action="store_true")
+    a = p.parse_args(argv)
+    try:
+        pred, _ = load_model(a.pred)
+        ref, _ = load_model(a.ref)
+        err = pose_errors(pred, ref)
+    except InputError as e:
+        if a.debug:
+            raise
+        print(f"refine-cameras eval: error: {e}", file=sys.stderr)
+        return 2
+    md = errors_markdown(err)
+    print(md)
+    if a.json:
+        _write_json(Path(a.json), err)
+    if a.md:
+        Path(a.md).write_text(md + "\n")
+    return 0
+
+
+def errors_markdown(err: dict) -> str:
+    r = err["rotation_deg"]
+    rows = ["| metric | mean | median | max |", "| --- | --- | --- | --- |"]
+    for k, unit in (("rotation_deg", "deg"), ("translation_rel", "x scene size"), ("focal_pct", "%"), ("pp_px", "px")):
+        v = err[k]
+        rows.append(f"| {k} ({unit}) | {v['mean']:.4g} | {v['median']:.4g} | {v['max']:.4g} |")
+    rows.append(f"\nimages: {err['num_images']}, under 0.1 deg: {100 * r['frac_below_0.1deg']:.0f}%, "
+                f"under 1 deg: {100 * r['frac_below_1deg']:.0f}%")
+    return "\n".join(rows)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "perturb":
+        return main_perturb(argv[1:])
+    if argv and argv[0] == "eval":
+        return main_eval(argv[1:])
+    if argv and argv[0] == "experiment":
+        from .experiment import main_experiment
+
+        return main_experiment(argv[1:])
+    if argv and argv[0] == "view":
+        from .viz import main_view
+
+        return main_view(argv[1:])
+    return main_refine(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,353 @@
+"""The optimisation loop: splats and COLMAP cameras, fitted together to the photos.
+
+Data flows one way: Scene (images, input cameras) -> Refiner (splats, camera parameters,
+optimisers) -> per step: camera parameters -> viewmat, K -> render -> loss -> backward -> step ->
+densify -> log -> RefineResult (refined cameras in the input's frame and scale, splats, report).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
+from .config import Config
+from .gaussians import Densifier, MCMCDensifier, Splats, active_sh_degree
+from .metrics import psnr, reprojection_errors, scene_scale, umeyama
+from .render import render, set_num_threads
+from .scene import Scene, points3d
+
+
+class NumericalError(RuntimeError):
+    """The optimisation produced NaN/inf repeatedly; the message names the image and the step."""
+
+
+@dataclass
+class RefineResult:
+    viewmats: dict  # image id -> refined T_cw (4x4 float64 numpy), in the input's frame and scale
+    intrinsics: dict  # camera id -> refined (fx, fy, cx, cy) at full resolution
+    splats: Splats  # in the same frame as the refined cameras
+    report: dict = field(default_factory=dict)
+
+
+def _ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM of two [H,W,3] images (kornia, 11x11 Gaussian window)."""
+    from kornia.metrics import ssim
+
+    return ssim(a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None], 11).mean()
+
+
+def _centres(V: torch.Tensor) -> torch.Tensor:
+    return -(V[:, :3, :3].transpose(1, 2) @ V[:, :3, 3:])[..., 0]
+
+
+def _apply_sim3(V: torch.Tensor, s: float, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """World-to-camera matrices after the world moved by x' = s R x + t (camera units scale by s)."""
+    out = V.clone()
+    out[:, :3, :3] = V[:, :3, :3] @ R.T
+    out[:, :3, 3] = -(out[:, :3, :3] @ t) + s * V[:, :3, 3]
+    return out
+
+
+def _quat_of(R: torch.Tensor) -> torch.Tensor:
+    """(w, x, y, z) of a rotation matrix (for rotations far from 180 degrees)."""
+    w = torch.sqrt(torch.clamp(1 + R[0, 0] + R[1, 1] + R[2, 2], min=1e-12)) / 2
+    return torch.stack([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
+
+
+def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+@torch.no_grad()
+def _transform_splats(splats: Splats, s: float, R: torch.Tensor, t: torch.Tensor) -> None:
+    """Move the splats with the world, x' = s R x + t. The gauge is a tiny motion, so the SH
+    coefficients of degree >= 1 are not rotated (their change is below what is measurable)."""
+    dt = splats.means.dtype
+    Rf, tf = R.to(dt), t.to(dt)
+    splats.means.copy_(s * splats.means @ Rf.T + tf)
+    splats.log_scales.add_(math.log(s))
+    splats.quats.copy_(_quat_mul(_quat_of(R).to(dt).expand_as(splats.quats), splats.quats))
+
+
+class Refiner:
+    """Joint refinement of splats and cameras of one :class:`Scene` with one :class:`Config`.
+
+    ``on_step(step, info)`` (optional) is called after every step with a dict of scalars; a
+    logger (e.g. Rerun) hooks in there. ``on_eval`` gets renders for inspection.
+    """
+
+    def __init__(self, scene: Scene, cfg: Config, *, on_step: Optional[Callable] = None,
+                 progress: Optional[Callable] = None):
+        self.scene, self.cfg = scene, cfg
+        self.on_step, self.progress = on_step, progress
+        self.gen = torch.Generator().manual_seed(cfg.optim.seed)
+        torch.manual_seed(cfg.optim.seed)
+        threads = cfg.optim.threads or os.cpu_count() or 1
+        set_num_threads(threads)
+        torch.set_num_threads(1)  # torch's ops here are small; its threads would only compete
+        xyz, rgb = points3d(scene)
+        self.splats = Splats.from_points(xyz, rgb, sh_degree=cfg.splats.sh_degree,
+                                         init_opacity=cfg.splats.init_opacity, knn=cfg.splats.knn)
+        names = {im.name: im.index for im in scene.images}
+        missing = [n for n in cfg.cameras.fixed_images if n not in names]
+        if missing:
+            raise ValueError(f"cameras.fixed_images: no image named {missing[0]!r} in the model")
+        cam_rows = {cid: k for k, cid in enumerate(sorted(scene.cameras))}
+        bad = [c for c in cfg.cameras.fixed_cameras if c not in cam_rows]
+        if bad:
+            raise ValueError(f"cameras.fixed_cameras: no camera with id {bad[0]} in the model")
+        self.cams = CameraParams.from_scene(
+            scene, tie_focal=True if cfg.cameras.tie_fx_fy else None,
+            learn_poses=cfg.cameras.poses, learn_focal=cfg.cameras.focal,
+            learn_pp=cfg.cameras.principal_point,
+            fixed_images=[names[n] for n in cfg.cameras.fixed_images],
+            fixed_cameras=[cam_rows[c] for c in cfg.cameras.fixed_cameras])
+        V0 = scene.viewmats()
+        c0 = _centres(V0)
+        # 3DGS's spatial scale: 1.1 x the largest distance of a camera centre to their centroid
+        self.scene_scale = float(torch.linalg.norm(c0 - c0.mean(0), dim=1).max()) * 1.1 or 1.0
+        self.scene_size = scene_scale(c0.numpy()) or 1.0  # median distance: the unit of errors
+        if cfg.cameras.condition:
+            # a unit parameter step moves projected points by ~1 px at the working resolution
+            h = conditioning_hints(scene, downscale=cfg.data.downscale)
+            inv = lambda v: 1.0 / max(float(v), 1e-12)
+            self.cams.set_units(pose=[inv(h["translation"])] * 3 + [inv(h["rotation"])] * 3,
+                                focal=[inv(h["focal"])] * 2, pp=[inv(h["principal_point"])] * 2)
+            self.hints = {k: float(v) for k, v in h.items() if k != "per_image"}
+        else:
+            self.hints = {}
+        s = cfg.splats
+        lrs = {"means": s.lr_means, "log_scales": s.lr_scales, "quats": s.lr_quats,
+               "opacity_logits": s.lr_opacity, "sh0": s.lr_sh0, "shN": s.lr_shN}
+        self.opt = torch.optim.Adam(self.splats.param_groups(lrs, self.scene_scale), eps=1e-15)
+        self.base_lrs = [g["lr"] for g in self.opt.param_groups]
+        c = cfg.cameras
+        cam_lr = {"pose": c.lr_pose, "focal": c.lr_focal, "pp": c.lr_pp}
+        groups = [dict(g, lr=cam_lr[g["name"]]) for g in self.cams.param_groups()]
+        self.cam_opt = torch.optim.Adam(groups) if groups else None
+        self.cam_base_lrs = [g["lr"] for g in groups]
+        self.exposure = None
+        if cfg.optim.exposure:
+            n = len(scene)
+            self.exposure = torch.zeros(n, 3, 4, dtype=torch.float32, requires_grad=True)  # delta of [A|b]
+            self.exp_opt = torch.optim.Adam([self.exposure], lr=1e-3)
+        if s.strategy == "3dgs":
+            self.densifier = Densifier(None, prune_opacity=s.prune_opacity,
+                                       max_gaussians=s.max_gaussians, generator=self.gen)
+        elif s.strategy == "mcmc":
+            self.densifier = MCMCDensifier(cap_max=s.max_gaussians, min_opacity=s.prune_opacity,
+                                           generator=self.gen)
+        else:
+            self.densifier = None
+        self.background = torch.zeros(3)
+        self.step = 0
+        self.skipped: list[dict] = []
+        self.history: list[dict] = []
+        self.warmup_eval: Optional[dict] = None
+
+    # --- one view ----------------------------------------------------------------------------
+    def _target(self, index: int, factor: int) -> torch.Tensor:
+        if factor == 1:
+            return self.scene.image(index)
+        level = int(round(math.log2(factor)))
+        if 2 ** level == factor:
+            return self.scene.pyramid(index, level + 1)[level]
+        img = self.scene.image(index)  # a factor that is no power of two: area resampling
+        h, w = img.shape[:2]
+        size = (max(1, round(h / factor)), max(1, round(w / factor)))
+        return F.interpolate(img.permute(2, 0, 1)[None], size=size, mode="area")[0].permute(1, 2, 0)
+
+    def render_view(self, index: int, factor: int = 1, *, refined: bool = True, sh_degree=None):
+        """(render output, target image, rendered colour) of image ``index`` at a pyramid factor."""
+        target = self._target(index, factor)
+        h, w = target.shape[:2]
+        if refined:
+            V, K = self.cams(index, size=(w, h))
+        else:  # the input cameras
+            V, K = self.cams.viewmats0[index], self.scene.intrinsics(index, size=(w, h))
+        degree = self.splats.sh_degree if sh_degree is None else sh_degree
+        out = render(*self.splats.render_args(), V.float().contiguous(), K.float().contiguous(), w, h,
+                     self.background, sh_degree=degree)
+        img = out.image
+        if self.exposure is not None:
+            E = self.exposure[index] + torch.eye(3, 4)
+            img = img @ E[:, :3].T + E[:, 3]
+        return out, target, img
+
+    def _loss(self, img: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        o = self.cfg.optim
+        loss = o.l1_weight * (img - target).abs().mean()
+        if o.ssim_weight > 0:
+            loss = loss + o.ssim_weight * (1 - _ssim(img, target))
+        return loss
+
+    # --- the loop ----------------------------------------------------------------------------
+    def _set_lrs(self, step: int) -> None:
+        steps = self.cfg.optim.steps
+        frac = step / max(1, steps - 1)
+        for g, lr in zip(self.opt.param_groups, self.base_lrs):
+            if g.get("name") == "means":  # 3DGS: positions decay 100x over the run
+                g["lr"] = lr * (0.01 ** frac)
+        if self.cam_opt is not None:
+            w = self.cfg.cameras.warmup
+            f = (step - w) / max(1, steps - 1 - w)
+            decay = self.cfg.cameras.lr_decay ** min(max(f, 0.0), 1.0)
+            for g, lr in zip(self.cam_opt.param_groups, self.cam_base_lrs):
+                g["lr"] = lr * decay
+
+    def _finite_grads(self) -> bool:
+        params = list(self.splats.parameters()) + list(self.cams.parameters())
+        if self.exposure is not None:
+            params.append(self.exposure)
+        return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
+
+    def _zero_grad(self) -> None:
+        self.opt.zero_grad(set_to_none=True)
+        if self.cam_opt is not None:
+            self.cam_opt.zero_grad(set_to_none=True)
+        if self.exposure is not None:
+            self.exp_opt.zero_grad(set_to_none=True)
+
+    def train_step(self, step: int, index: int) -> dict:
+        cfg = self.cfg
+        factor = cfg.optim.pyramid_factor(step)
+        degree = active_sh_degree(step, cfg.splats.sh_every, cfg.splats.sh_degree)
+        self._set_lrs(step)
+        out, target, img = self.render_view(index, factor, sh_degree=degree)
+        loss = self._loss(img, target)
+        if isinstance(self.densifier, MCMCDensifier):
+            loss = loss + self.densifier.regularizer(self.splats)
+        self._zero_grad()
+        loss.backward()
+        info = {"step": step, "image": index, "loss": float(loss), "factor": factor, "sh_degree": degree}
+        if not (math.isfinite(info["loss"]) and self._finite_grads()):
+            # a bad step is rejected, not taken; many in a row stop the run with a diagnosis
+            self.skipped.append({"step": step, "image": self.scene.images[index].name})
+            recent = [s for s in self.skipped if s["step"] > step - 20]
+            if len(recent) >= 10:
+                raise NumericalError(f"non-finite loss or gradient at step {step} on image "
+                                     f"{self.scene.images[index].name} (10 of the last 20 steps)")
+            self._zero_grad()
+            info["skipped"] = True
+            return info
+        if isinstance(self.densifier, Densifier):
+            h, w = target.shape[:2]
+            self.densifier.update(out, grad_scale=0.5 * max(w, h))  # NDC units, as 3DGS
+        self.opt.step()
+        if self.cam_opt is not None and step >= cfg.cameras.warmup:
+            self.cam_opt.step()
+        if self.exposure is not None:
+            self.exp_opt.step()
+        self._densify(step)
+        with torch.no_grad():
+            info["psnr"] = psnr(img.detach().clamp(0, 1), target)
+        info["gaussians"] = len(self.splats)
+        return info
+
+    def _densify(self, step: int) -> None:
+        s = self.cfg.splats
+        if self.densifier is None or step < s.densify_from or step > s.densify_until:
+            return
+        if (step - s.densify_from) % s.densify_every or step == s.densify_from:
+            return
+        if isinstance(self.densifier, Densifier):
+            self.densifier.step(self.splats, self.opt, self.scene_scale)
+            if s.opacity_reset_every and step % s.opacity_reset_every == 0:
+                self.densifier.reset_opacity(self.splats, self.opt)
+        else:
+            self.densifier.step(self.splats, self.opt)
+
+    @torch.no_grad()
+    def evaluate(self, refined: bool = True) -> dict:
+        """Loss and PSNR of every image at the working resolution (no training)."""
+        losses, psnrs = [], []
+        for i in range(len(self.scene)):
+            _, target, img = self.render_view(i, 1, refined=refined)
+            losses.append(float(self._loss(img, target)))
+            psnrs.append(psnr(img.clamp(0, 1), target))
+        return {"loss": float(np.mean(losses)), "psnr": float(np.mean(psnrs)),
+                "per_image_psnr": psnrs}
+
+    def run(self) -> RefineResult:
+        cfg = self.cfg
+        n = len(self.scene)
+        t0 = time.perf_counter()
+        order: list[int] = []
+        for step in range(cfg.optim.steps):
+            if step == cfg.cameras.warmup and self.warmup_eval is None:
+                self.warmup_eval = self.evaluate(refined=False)
+            if not order:
+                order = torch.randperm(n, generator=self.gen).tolist()
+            info = self.train_step(step, order.pop())
+            info["elapsed_s"] = time.perf_counter() - t0
+            if self.on_step is not None:
+                self.on_step(self, info)
+            if self.progress is not None:
+                self.progress(info)
+            self.step = step + 1
+        train_s = time.perf_counter() - t0
+        if self.warmup_eval is None:
+            self.warmup_eval = self.evaluate(refined=False)
+        return self.finish(train_s)
+
+    @torch.no_grad()
+    def finish(self, train_s: float) -> RefineResult:
+        scene = self.scene
+        final = self.evaluate(refined=True)
+        input_cams = self.evaluate(refined=False)
+        V0 = self.cams.viewmats0
+        V1 = self.cams.viewmats()
+        # remove the similarity gauge: align the refined centres onto the input's
+        sim = umeyama(_centres(V1).numpy(), _centres(V0).numpy())
+        s, R, t = float(sim.scale), torch.as_tensor(sim.rotation), torch.as_tensor(sim.translation)
+        V = _apply_sim3(V1, s, R, t)
+        _transform_splats(self.splats, s, R, t)
+        K0 = self.cams.intrinsics0
+        K1 = self.cams.camera_intrinsics()
+        viewmats = {im.image_id: V[k].numpy() for k, im in enumerate(scene.images)}
+        intrinsics = {cid: tuple(float(v) for v in K1[k]) for k, cid in enumerate(sorted(scene.cameras))}
+        D = V @ torch.linalg.inv(V0)
+        rot = rotation_angle_deg(D[:, :3, :3])
+        shift = torch.linalg.norm(_centres(V) - _centres(V0), dim=1)
+        images = [{"image_id": im.image_id, "name": im.name, "rotation_deg": float(rot[k]),
+                   "translation": float(shift[k]), "translation_rel": float(shift[k]) / self.scene_size,
+                   "psnr_before": self.warmup_eval["per_image_psnr"][k], "psnr_after": final["per_image_psnr"][k]}
+                  for k, im in enumerate(scene.images)]
+        cameras = []
+        for k, cid in enumerate(sorted(scene.cameras)):
+            cameras.append({"camera_id": cid, "model": scene.cameras[cid].model,
+                            "before": dict(zip(("fx", "fy", "cx", "cy"), map(float, K0[k]))),
+                            "after": dict(zip(("fx", "fy", "cx", "cy"), map(float, K1[k])))})
+        reproj_before = reprojection_errors(scene.reconstruction)
+        reproj_after = reprojection_errors(scene.reconstruction, viewmats=viewmats, intrinsics=intrinsics)
+        report = {
+            "images": images,
+            "cameras": cameras,
+            "photometric": {
+                "before": {"loss": self.warmup_eval["loss"], "psnr": self.warmup_eval["psnr"],
+                           "what": "input cameras, splats after the warm-up"},
+                "after": {"loss": final["loss"], "psnr": final["psnr"], "what": "refined cameras, final splats"},
+                "input_cameras_final_splats": {"loss": input_cams["loss"], "psnr": input_cams["psnr"]},
+            },
+            "reprojection_px": {"before": reproj_before, "after": reproj_after},
+            "gauge": {"scale": s, "rotation_deg": float(rotation_angle_deg(R[None])[0]),
+                      "translation": float(torch.linalg.norm(t))},
+            "iterations": self.cfg.optim.steps,
+            "skipped_steps": self.skipped,
+            "gaussians": len(self.splats),
+            "conditioning_px_per_unit": self.hints,
+            "time_s": {"train": train_s},
+        }
+        return RefineResult(viewmats=viewmats, intrinsics=intrinsics, splats=self.splats, report=report)
