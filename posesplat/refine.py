@@ -144,7 +144,7 @@ class Refiner:
             self.exposure = torch.zeros(n, 3, 4, dtype=torch.float32, requires_grad=True)  # delta of [A|b]
             self.exp_opt = torch.optim.Adam([self.exposure], lr=1e-3)
         if s.strategy == "3dgs":
-            self.densifier = Densifier(None, prune_opacity=s.prune_opacity,
+            self.densifier = Densifier(s.grad_threshold_ndc, prune_opacity=s.prune_opacity,
                                        max_gaussians=s.max_gaussians, generator=self.gen)
         elif s.strategy == "mcmc":
             self.densifier = MCMCDensifier(cap_max=s.max_gaussians, min_opacity=s.prune_opacity,

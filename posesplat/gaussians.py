@@ -1,0 +1,813 @@
+"""Trainable Gaussian splats, their densification, and their PLY files.
+
+The parameterisation is the usual 3DGS one (what the optimiser sees):
+
+========================  ==========  =================================================
+parameter                 shape       meaning (what ``posesplat.render`` gets)
+========================  ==========  =================================================
+``means``                 [N,3]       world positions (as they are)
+``log_scales``            [N,3]       log of the linear standard deviations (``exp``)
+``quats``                 [N,4]       rotation (w, x, y, z), any norm (the renderer normalises)
+``opacity_logits``        [N]         logit of the opacity (``sigmoid``)
+``sh0``                   [N,1,3]     SH DC coefficient per channel
+``shN``                   [N,K-1,3]   higher SH coefficients, K = (degree+1)^2, degree 0..3
+========================  ==========  =================================================
+
+A training step, 3DGS style::
+
+    splats = Splats.from_points(xyz, rgb)
+    optimizer = torch.optim.Adam(splats.param_groups(None, scene_scale), eps=1e-15)
+    densifier = Densifier(generator=torch.Generator().manual_seed(0))
+    for step in range(n_steps):
+        out = posesplat.render(*splats.render_args(), viewmat, K, W, H,
+                               sh_degree=active_sh_degree(step, 1000, splats.sh_degree))
+        loss = (out.image - target).abs().mean()
+        loss.backward()
+        densifier.update(out)              # reads out.means2d.grad and out.radii
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        if 500 <= step < 15000 and step % 100 == 0:
+            densifier.step(splats, optimizer, scene_scale, prune_screen=step > 3000)
+        if step % 3000 == 0 and step > 0:
+            densifier.reset_opacity(splats, optimizer)
+
+Whenever Gaussians are added or removed the ``nn.Parameter`` objects of ``splats`` are replaced
+(``edit_splats``): the optimiser's param groups are pointed at the new tensors and its per-row
+state (Adam's ``exp_avg``, ``exp_avg_sq``, ``max_exp_avg_sq``) follows the kept Gaussians while the
+new Gaussians' rows start at zero; Adam's ``step`` counter is kept (as 3DGS does). Keep no other
+references to the old parameters across a densification step.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import secrets
+from typing import Dict, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+from torch import nn
+
+from .conventions import SH_C0
+from .render_output import RenderOutput
+
+__all__ = [
+    "PARAM_NAMES",
+    "DEFAULT_LRS",
+    "Splats",
+    "Densifier",
+    "MCMCDensifier",
+    "edit_splats",
+    "reset_opacity",
+    "active_sh_degree",
+    "exponential_lr",
+    "rgb_to_sh0",
+    "sh0_to_rgb",
+    "quat_to_rotmat",
+    "ply_field_names",
+    "save_ply",
+    "load_ply",
+]
+
+PARAM_NAMES: Tuple[str, ...] = ("means", "log_scales", "quats", "opacity_logits", "sh0", "shN")
+
+#: Learning rates of 3DGS (``means`` is multiplied by the scene scale in ``param_groups``).
+DEFAULT_LRS: Dict[str, float] = {
+    "means": 1.6e-4,
+    "log_scales": 5e-3,
+    "quats": 1e-3,
+    "opacity_logits": 5e-2,
+    "sh0": 2.5e-3,
+    "shN": 2.5e-3 / 20.0,
+}
+
+_MAX_SH_DEGREE = 3
+
+
+def rgb_to_sh0(rgb: torch.Tensor) -> torch.Tensor:
+    """RGB in [0, 1] -> SH DC coefficient (the renderer adds 0.5 back): ``(rgb - 0.5) / C0``."""
+    return (rgb - 0.5) / SH_C0
+
+
+def sh0_to_rgb(sh0: torch.Tensor) -> torch.Tensor:
+    """SH DC coefficient -> the view-independent colour it encodes (before the renderer's max(0, .))."""
+    return sh0 * SH_C0 + 0.5
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
+    """[N,4] quaternions (w, x, y, z), any norm -> [N,3,3] rotation matrices."""
+    q = quats / quats.norm(dim=-1, keepdim=True)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], -1).reshape(*q.shape[:-1], 3, 3)
+
+
+def _degree_of(k: int) -> int:
+    d = int(round(math.sqrt(k))) - 1
+    if (d + 1) ** 2 != k or not 0 <= d <= _MAX_SH_DEGREE:
+        raise ValueError(f"SH needs K = 1, 4, 9 or 16 coefficients, got K = {k}")
+    return d
+
+
+class Splats(nn.Module):
+    """The trainable parameters of N Gaussians (see the module docstring for the layout)."""
+
+    means: nn.Parameter
+    log_scales: nn.Parameter
+    quats: nn.Parameter
+    opacity_logits: nn.Parameter
+    sh0: nn.Parameter
+    shN: nn.Parameter
+
+    def __init__(self, means: torch.Tensor, log_scales: torch.Tensor, quats: torch.Tensor,
+                 opacity_logits: torch.Tensor, sh0: torch.Tensor, shN: torch.Tensor):
+        super().__init__()
+        n = means.shape[0]
+        shapes = {"means": (n, 3), "log_scales": (n, 3), "quats": (n, 4), "opacity_logits": (n,)}
+        values = dict(means=means, log_scales=log_scales, quats=quats,
+                      opacity_logits=opacity_logits, sh0=sh0, shN=shN)
+        for name, shape in shapes.items():
+            if tuple(values[name].shape) != shape:
+                raise ValueError(f"{name}: expected shape {list(shape)}, got {list(values[name].shape)}")
+        if tuple(sh0.shape) != (n, 1, 3):
+            raise ValueError(f"sh0: expected shape [{n},1,3], got {list(sh0.shape)}")
+        if shN.dim() != 3 or shN.shape[0] != n or shN.shape[2] != 3:
+            raise ValueError(f"shN: expected shape [{n},K-1,3], got {list(shN.shape)}")
+        _degree_of(shN.shape[1] + 1)
+        dtype = means.dtype
+        for name in PARAM_NAMES:
+            t = values[name]
+            if t.dtype != dtype:
+                raise TypeError(f"{name}: dtype {t.dtype} differs from means' {dtype}")
+            setattr(self, name, nn.Parameter(t.detach().clone().contiguous()))
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def from_points(cls, xyz, rgb, sh_degree: int = 3, init_opacity: float = 0.1, knn: int = 3,
+                    dtype: torch.dtype = torch.float32) -> "Splats":
+        """One isotropic Gaussian per point (e.g. a COLMAP sparse cloud).
+
+        Args:
+            xyz: [P,3] points (tensor or array).
+            rgb: [P,3] colours in [0, 1].
+            sh_degree: 0..3; the higher coefficients start at zero.
+            init_opacity: opacity of every Gaussian, in (0, 1).
+            knn: the scale is the mean Euclidean distance to the ``knn`` nearest other points
+                (scipy cKDTree; duplicates count, at distance 0), floored at 1e-7. With fewer
+                than ``knn + 1`` points the available neighbours are used; a lone point gets 0.01.
+            dtype: float32 (default) or float64.
+        """
+        from scipy.spatial import cKDTree
+
+        pts = np.ascontiguousarray(np.asarray(_to_numpy(xyz), dtype=np.float64))
+        col = np.asarray(_to_numpy(rgb), dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"xyz: expected shape [P,3], got {list(pts.shape)}")
+        if col.shape != pts.shape:
+            raise ValueError(f"rgb: expected shape {list(pts.shape)}, got {list(col.shape)}")
+        if not 0 <= int(sh_degree) <= _MAX_SH_DEGREE:
+            raise ValueError(f"sh_degree must be in 0..3, got {sh_degree}")
+        if not 0.0 < init_opacity < 1.0:
+            raise ValueError(f"init_opacity must be in (0, 1), got {init_opacity}")
+        if int(knn) < 1:
+            raise ValueError(f"knn must be >= 1, got {knn}")
+        if not np.isfinite(pts).all():
+            raise ValueError("xyz must be finite")
+        p = pts.shape[0]
+        k = min(int(knn), p - 1)
+        if k >= 1:
+            dist, _ = cKDTree(pts).query(pts, k=k + 1)
+            scale = dist[:, 1:].mean(axis=1)  # column 0: the point itself (or a duplicate, at 0)
+        else:
+            scale = np.full(p, 0.01)
+        scale = np.maximum(scale, 1e-7)
+        n_rest = (int(sh_degree) + 1) ** 2 - 1
+        means = torch.from_numpy(pts).to(dtype)
+        log_scales = torch.from_numpy(np.log(scale)).to(dtype)[:, None].repeat(1, 3)
+        quats = torch.zeros(p, 4, dtype=dtype)
+        quats[:, 0] = 1.0
+        logits = torch.full((p,), _logit(float(init_opacity)), dtype=dtype)
+        sh0 = rgb_to_sh0(torch.from_numpy(col)).to(dtype)[:, None, :]
+        shN = torch.zeros(p, n_rest, 3, dtype=dtype)
+        return cls(means, log_scales, quats, logits, sh0, shN)
+
+    @classmethod
+    def empty(cls, n: int = 0, sh_degree: int = 3, dtype: torch.dtype = torch.float32) -> "Splats":
+        """N Gaussians at the origin, unit scale, identity rotation, opacity 0.5, grey."""
+        quats = torch.zeros(n, 4, dtype=dtype)
+        quats[:, 0] = 1.0
+        return cls(torch.zeros(n, 3, dtype=dtype), torch.zeros(n, 3, dtype=dtype), quats,
+                   torch.zeros(n, dtype=dtype), torch.zeros(n, 1, 3, dtype=dtype),
+                   torch.zeros(n, (sh_degree + 1) ** 2 - 1, 3, dtype=dtype))
+
+    # ---------------------------------------------------------------- views
+    def __len__(self) -> int:
+        return int(self.means.shape[0])
+
+    @property
+    def num_gaussians(self) -> int:
+        return len(self)
+
+    @property
+    def sh_degree(self) -> int:
+        """The SH degree the coefficients allow (0..3)."""
+        return _degree_of(self.shN.shape[1] + 1)
+
+    @property
+    def scales(self) -> torch.Tensor:
+        return torch.exp(self.log_scales)
+
+    @property
+    def opacities(self) -> torch.Tensor:
+        return torch.sigmoid(self.opacity_logits)
+
+    @property
+    def colors(self) -> torch.Tensor:
+        """[N,K,3] SH coefficients, DC first."""
+        return torch.cat([self.sh0, self.shN], dim=1)
+
+    def params(self) -> Dict[str, nn.Parameter]:
+        return {name: getattr(self, name) for name in PARAM_NAMES}
+
+    def render_args(self) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(means, quats, scales, opacities, colors), differentiable, contiguous, for ``posesplat.render``.
+
+        scales = exp(log_scales), opacities = sigmoid(opacity_logits), colors = cat(sh0, shN) [N,K,3].
+        Use it as ``render(*splats.render_args(), viewmat, intrinsics, W, H, sh_degree=...)``.
+        """
+        return (self.means.contiguous(), self.quats.contiguous(), self.scales.contiguous(),
+                self.opacities.contiguous(), self.colors.contiguous())
+
+    def param_groups(self, lrs: Optional[Mapping[str, float]] = None,
+                     scene_scale: float = 1.0) -> list:
+        """Param groups for ``torch.optim.Adam``: one group per parameter, tagged with ``name``.
+
+        ``lrs`` overrides entries of ``DEFAULT_LRS`` (keys from ``PARAM_NAMES``); the means'
+        learning rate is multiplied by ``scene_scale`` (3DGS's ``spatial_lr_scale``, e.g. 1.1 x the
+        radius of the camera centres), so it is in scene units per step. 3DGS uses Adam's eps=1e-15.
+        """
+        lrs = dict(lrs or {})
+        unknown = set(lrs) - set(PARAM_NAMES)
+        if unknown:
+            raise KeyError(f"unknown learning-rate keys {sorted(unknown)}; expected {list(PARAM_NAMES)}")
+        if not (scene_scale > 0 and math.isfinite(scene_scale)):
+            raise ValueError(f"scene_scale must be positive, got {scene_scale}")
+        groups = []
+        for name in PARAM_NAMES:
+            lr = float(lrs.get(name, DEFAULT_LRS[name]))
+            if name == "means":
+                lr *= float(scene_scale)
+            groups.append({"params": [getattr(self, name)], "lr": lr, "name": name})
+        return groups
+
+    def extra_repr(self) -> str:
+        return f"n={len(self)}, sh_degree={self.sh_degree}, dtype={self.means.dtype}"
+
+
+def _to_numpy(a) -> np.ndarray:
+    if isinstance(a, torch.Tensor):
+        return a.detach().cpu().numpy()
+    return np.asarray(a)
+
+
+# -------------------------------------------------------------------- schedules
+def active_sh_degree(step: int, every: int, max_degree: int) -> int:
+    """SH degree to render with at ``step`` (from 0): one more every ``every`` steps, up to max_degree.
+
+    3DGS: ``active_sh_degree(step, 1000, 3)`` -> 0 for steps 0..999, 1 for 1000..1999, ...
+    """
+    if every <= 0:
+        raise ValueError(f"every must be positive, got {every}")
+    if not 0 <= max_degree <= _MAX_SH_DEGREE:
+        raise ValueError(f"max_degree must be in 0..3, got {max_degree}")
+    return int(min(max_degree, max(0, int(step)) // int(every)))
+
+
+def exponential_lr(step: int, lr_init: float, lr_final: float, max_steps: int) -> float:
+    """Log-linear decay from lr_init (step 0) to lr_final (step >= max_steps), 3DGS's means schedule."""
+    t = min(max(step / max(max_steps, 1), 0.0), 1.0)
+    return float(math.exp(math.log(lr_init) * (1 - t) + math.log(lr_final) * t))
+
+
+# -------------------------------------------------------------------- editing with the optimiser
+def _find_in_optimizer(optimizer: torch.optim.Optimizer, param: torch.Tensor):
+    for group in optimizer.param_groups:
+        for i, p in enumerate(group["params"]):
+            if p is param:
+                return group, i
+    return None, None
+
+
+def edit_splats(splats: Splats, optimizer: Optional[torch.optim.Optimizer],
+                keep: torch.Tensor, new: Optional[Mapping[str, torch.Tensor]] = None) -> None:
+    """Replace every parameter ``p`` by ``cat(p[keep], new[name])``, carrying the optimiser state.
+
+    Args:
+        splats: edited in place (its ``nn.Parameter`` objects are replaced).
+        optimizer: any optimiser over (some of) the splat parameters, e.g. torch.optim.Adam, or None.
+            Each replaced parameter takes the old one's slot in its param group; state tensors
+            shaped like the parameter (``exp_avg``, ``exp_avg_sq``, ``max_exp_avg_sq``) keep the rows
+            ``keep`` and get zero rows for the new Gaussians; other state (``step``) is kept.
+        keep: bool mask [N] or int64 indices of the Gaussians kept, in the order given.
+        new: rows appended after the kept ones, one tensor per name in ``PARAM_NAMES`` (all or none).
+    """
+    n = len(splats)
+    keep = torch.as_tensor(keep)
+    if keep.dtype == torch.bool:
+        if keep.shape != (n,):
+            raise ValueError(f"keep: bool mask must have shape [{n}], got {list(keep.shape)}")
+        keep = torch.nonzero(keep, as_tuple=False).flatten()
+    keep = keep.to(torch.long)
+    if new is not None and set(new) != set(PARAM_NAMES):
+        raise KeyError(f"new needs exactly the keys {list(PARAM_NAMES)}, got {sorted(new)}")
+    n_new = 0 if new is None else int(new["means"].shape[0])
+    for name in PARAM_NAMES:
+        old = getattr(splats, name)
+        with torch.no_grad():
+            value = old.detach()[keep]
+            if n_new:
+                add = new[name].detach().to(old.dtype)
+                if tuple(add.shape[1:]) != tuple(old.shape[1:]) or add.shape[0] != n_new:
+                    raise ValueError(f"new[{name!r}]: expected shape [{n_new},{','.join(map(str, old.shape[1:]))}], "
+                                     f"got {list(add.shape)}")
+                value = torch.cat([value, add], dim=0)
+        param = nn.Parameter(value.contiguous(), requires_grad=old.requires_grad)
+        if optimizer is not None:
+            group, i = _find_in_optimizer(optimizer, old)
+            if group is not None:
+                group["params"][i] = param
+                state = optimizer.state.pop(old, None)
+                if state:
+                    for key, v in list(state.items()):
+                        if isinstance(v, torch.Tensor) and v.shape == old.shape:
+                            rows = v[keep]
+                            if n_new:
+                                rows = torch.cat([rows, v.new_zeros((n_new, *v.shape[1:]))], dim=0)
+                            state[key] = rows.contiguous()
+                    optimizer.state[param] = state
+        setattr(splats, name, param)
+
+
+def _zero_state_rows(optimizer: Optional[torch.optim.Optimizer], param: torch.Tensor,
+                     rows: Optional[torch.Tensor] = None) -> None:
+    if optimizer is None:
+        return
+    state = optimizer.state.get(param)
+    if not state:
+        return
+    for key, v in state.items():
+        if isinstance(v, torch.Tensor) and v.shape == param.shape:
+            if rows is None:
+                v.zero_()
+            else:
+                v[rows] = 0
+
+
+def reset_opacity(splats: Splats, optimizer: Optional[torch.optim.Optimizer], value: float = 0.01) -> None:
+    """3DGS's opacity reset: opacity = min(opacity, value); the logits' optimiser state is zeroed.
+
+    The parameter is edited in place (same tensor object), so no optimiser surgery is needed.
+    """
+    if not 0.0 < value < 1.0:
+        raise ValueError(f"value must be in (0, 1), got {value}")
+    p = splats.opacity_logits
+    with torch.no_grad():
+        p.clamp_(max=_logit(float(value)))
+    _zero_state_rows(optimizer, p)
+
+
+# -------------------------------------------------------------------- 3DGS densification
+class Densifier:
+    """3DGS adaptive density control: clone, split, prune.
+
+    Call ``update(out)`` after every ``loss.backward()`` (once per rendered view) and
+    ``step(splats, optimizer, scene_scale)`` every ``densify_every`` steps; ``step`` resets the
+    statistics.
+
+    Args:
+        grad_threshold: densify a Gaussian when its mean 2D-mean gradient norm over the views that
+            saw it, ``|d loss / d means2d|`` (units: loss per pixel), is >= this. None (default): the
+            3DGS threshold, 0.0002 in NDC units, converted to pixels for the rendered image size,
+            ``0.0002 / (0.5 * max(W, H))`` (NDC spans 2 units over W pixels, so a gradient per NDC
+            unit is the pixel gradient times W/2; W, H: the largest render size seen since the last
+            step). Note the direction of the conversion: a threshold of 0.0002 * 0.5 * max(W, H)
+            would be the NDC threshold multiplied, not divided, by the pixels-per-NDC-unit factor.
+            Like 3DGS, it assumes a loss averaged over pixels (L1/SSIM means); a loss summed over
+            pixels has gradients W*H times larger. Before any ``update`` nothing is densified.
+        percent_dense: Gaussians whose largest scale is <= percent_dense * scene_scale are cloned,
+            larger ones are split (3DGS: 0.01).
+        n_split: children per split Gaussian (3DGS: 2), sampled from the parent's Gaussian.
+        split_scale_factor: a child's scales are the parent's / this (3DGS: 0.8 * n_split = 1.6).
+        prune_opacity: prune Gaussians with opacity < this (3DGS: 0.005).
+        max_world_scale: prune Gaussians whose largest scale is > this * scene_scale (3DGS: 0.1).
+        max_screen_radius: prune Gaussians whose largest screen radius (``out.radii``, pixels of the
+            rendered image) since the last step is > this (3DGS: 20); None: never.
+        max_gaussians: ``step`` never makes more than this many (densification candidates are
+            taken by decreasing gradient until the cap is reached).
+        generator: torch.Generator for the split samples (determinism); default seeded with 0.
+    """
+
+    def __init__(self, grad_threshold: Optional[float] = None, *, percent_dense: float = 0.01,
+                 n_split: int = 2, split_scale_factor: float = 1.6, prune_opacity: float = 0.005,
+                 max_world_scale: float = 0.1, max_screen_radius: Optional[float] = 20.0,
+                 max_gaussians: int = 3_000_000, generator: Optional[torch.Generator] = None):
+        if grad_threshold is not None and not grad_threshold > 0:
+            raise ValueError(f"grad_threshold must be positive, got {grad_threshold}")
+        if n_split < 2:
+            raise ValueError(f"n_split must be >= 2, got {n_split}")
+        if not split_scale_factor > 0:
+            raise ValueError(f"split_scale_factor must be positive, got {split_scale_factor}")
+        if max_gaussians < 0:
+            raise ValueError(f"max_gaussians must be >= 0, got {max_gaussians}")
+        self.grad_threshold = grad_threshold
+        self.percent_dense = float(percent_dense)
+        self.n_split = int(n_split)
+        self.split_scale_factor = float(split_scale_factor)
+        self.prune_opacity = float(prune_opacity)
+        self.max_world_scale = float(max_world_scale)
+        self.max_screen_radius = max_screen_radius
+        self.max_gaussians = int(max_gaussians)
+        self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
+        self.grad_accum: Optional[torch.Tensor] = None  # [N] float64, sum of |grad| over views seen
+        self.count: Optional[torch.Tensor] = None       # [N] int64, views that saw each Gaussian
+        self.max_radii: Optional[torch.Tensor] = None   # [N] int32, largest screen radius (px)
+        self.image_size: Optional[Tuple[int, int]] = None  # (W, H) of the last update
+
+    # ---------------------------------------------------------------- statistics
+    def reset_stats(self, n: int) -> None:
+        self.grad_accum = torch.zeros(n, dtype=torch.float64)
+        self.count = torch.zeros(n, dtype=torch.int64)
+        self.max_radii = torch.zeros(n, dtype=torch.int32)
+
+    def update(self, out: RenderOutput, grad_scale: float = 1.0) -> None:
+        """Accumulate one view's statistics, after ``backward`` (needs ``out.means2d.grad``).
+
+        ``grad_scale`` multiplies the gradient norms first, e.g. ``0.5 * max(W, H)`` to accumulate
+        them in NDC units (then give ``grad_threshold`` in NDC units too) when views are rendered
+        at several sizes (coarse-to-fine).
+        """
+        grad = out.means2d.grad
+        if grad is None:
+            raise RuntimeError("out.means2d.grad is None: call loss.backward() before Densifier.update, "
+                               "and render with parameters that require grad")
+        n = grad.shape[0]
+        if self.grad_accum is None:
+            self.reset_stats(n)
+        elif self.grad_accum.shape[0] != n:
+            raise ValueError(f"the render has {n} Gaussians but the statistics have {self.grad_accum.shape[0]}: "
+                             "edit the splats only through Densifier.step (or call reset_stats)")
+        with torch.no_grad():
+            vis = out.radii > 0
+            norms = grad.detach()[vis].to(torch.float64).norm(dim=-1) * float(grad_scale)
+            self.grad_accum[vis] += norms
+            self.count[vis] += 1
+            self.max_radii = torch.maximum(self.max_radii, out.radii.to(torch.int32))
+        h, w = int(out.image.shape[0]), int(out.image.shape[1])
+        self.image_size = (w, h) if self.image_size is None else (max(w, self.image_size[0]),
+                                                                  max(h, self.image_size[1]))
+
+    def threshold(self) -> Optional[float]:
+        """The gradient threshold in loss per pixel (None before any update with the default)."""
+        if self.grad_threshold is not None:
+            return float(self.grad_threshold)
+        if self.image_size is None:
+            return None
+        return 0.0002 / (0.5 * max(self.image_size))
+
+    def mean_grads(self) -> torch.Tensor:
+        return self.grad_accum / self.count.clamp_min(1).to(torch.float64)
+
+    # ---------------------------------------------------------------- the step
+    def step(self, splats: Splats, optimizer: Optional[torch.optim.Optimizer], scene_scale: float,
+             *, densify: bool = True, prune_screen: bool = True) -> Dict[str, int]:
+        """Clone, split and prune, then reset the statistics. Returns counts of what happened.
+
+        Order of the result: the kept original Gaussians (in their order), then the clones (in
+        the order of their sources), then the split children (first children, then second ...).
+        Pruning, as in 3DGS, applies to the clones and children too (by opacity and world size;
+        they have no screen radius yet).
+        """
+        n = len(splats)
+        if self.grad_accum is None or self.grad_accum.shape[0] != n:
+            if self.grad_accum is not None:
+                raise ValueError(f"the splats have {n} Gaussians but the statistics have "
+                                 f"{self.grad_accum.shape[0]}")
+            self.reset_stats(n)
+        if not (scene_scale > 0 and math.isfinite(scene_scale)):
+            raise ValueError(f"scene_scale must be positive, got {scene_scale}")
+        with torch.no_grad():
+            p = {k: v.detach() for k, v in splats.params().items()}
+            max_scale = torch.exp(p["log_scales"]).amax(dim=-1)
+            grads = self.mean_grads()
+            thr = self.threshold()
+            if densify and thr is not None and n > 0:
+                cand = grads >= thr
+            else:
+                cand = torch.zeros(n, dtype=torch.bool)
+            small = max_scale <= self.percent_dense * scene_scale
+            # the cap: candidates by decreasing gradient (stable) while they fit
+            cost = torch.where(small, 1, self.n_split - 1).to(torch.int64)
+            budget = max(0, self.max_gaussians - n)
+            idx = torch.nonzero(cand).flatten()
+            if idx.numel():
+                order = torch.sort(grads[idx], descending=True, stable=True).indices
+                idx = idx[order]
+                fits = torch.cumsum(cost[idx], 0) <= budget
+                idx = idx[fits]
+                cand = torch.zeros(n, dtype=torch.bool)
+                cand[idx] = True
+            clone = cand & small
+            split = cand & ~small
+            clone_idx = torch.nonzero(clone).flatten()
+            split_idx = torch.nonzero(split).flatten()
+
+            new_parts = []
+            if clone_idx.numel():
+                new_parts.append({k: v[clone_idx] for k, v in p.items()})
+            if split_idx.numel():
+                m = self.n_split
+                scales = torch.exp(p["log_scales"][split_idx]).repeat(m, 1)
+                samples = torch.randn(scales.shape, generator=self.generator, dtype=torch.float64)
+                samples = samples.to(scales.dtype) * scales
+                rot = quat_to_rotmat(p["quats"][split_idx]).repeat(m, 1, 1)
+                child = {k: v[split_idx].repeat(m, *([1] * (v.dim() - 1))) for k, v in p.items()}
+                child["means"] = child["means"] + torch.einsum("nij,nj->ni", rot, samples)
+                child["log_scales"] = torch.log(scales / self.split_scale_factor)
+                new_parts.append(child)
+            new = ({k: torch.cat([part[k] for part in new_parts], 0) for k in PARAM_NAMES}
+                   if new_parts else None)
+
+            def prune_mask(logits, log_scales):
+                op = torch.sigmoid(logits)
+                bad = op < self.prune_opacity
+                bad |= torch.exp(log_scales).amax(dim=-1) > self.max_world_scale * scene_scale
+                return bad
+
+            bad = prune_mask(p["opacity_logits"], p["log_scales"])
+            if prune_screen and self.max_screen_radius is not None:
+                bad |= self.max_radii.to(torch.float64) > float(self.max_screen_radius)
+            keep = ~(bad | split)
+            if new is not None:
+                keep_new = ~prune_mask(new["opacity_logits"], new["log_scales"])
+                new = {k: v[keep_new] for k, v in new.items()} if bool(keep_new.any()) else None
+            n_new = 0 if new is None else int(new["means"].shape[0])
+            edit_splats(splats, optimizer, keep, new)
+            stats = {"before": n, "cloned": int(clone_idx.numel()), "split": int(split_idx.numel()),
+                     "pruned": int(n + clone_idx.numel() + self.n_split * split_idx.numel()
+                                   - split_idx.numel() - len(splats)),
+                     "after": len(splats)}
+            assert stats["after"] == int(keep.sum()) + n_new
+        self.reset_stats(len(splats))
+        return stats
+
+    def prune(self, splats: Splats, optimizer: Optional[torch.optim.Optimizer], scene_scale: float,
+              *, prune_screen: bool = True) -> Dict[str, int]:
+        """Only the pruning part of ``step``."""
+        return self.step(splats, optimizer, scene_scale, densify=False, prune_screen=prune_screen)
+
+    def reset_opacity(self, splats: Splats, optimizer: Optional[torch.optim.Optimizer],
+                      value: float = 0.01) -> None:
+        """opacity = min(opacity, value) and the logits' Adam state zeroed (3DGS, every 3000 steps)."""
+        reset_opacity(splats, optimizer, value)
+
+
+# -------------------------------------------------------------------- 3DGS-MCMC
+class MCMCDensifier:
+    """3DGS as MCMC (Kheradmand et al. 2024): relocate dead Gaussians, grow to a cap, noise means.
+
+    Call ``step(splats, optimizer)`` every 100 steps (3DGS-MCMC: from 500 to 25000) and
+    ``inject_noise(splats, lr_means)`` after every optimiser step. The paper also adds
+    ``opacity_reg * opacities.mean() + scale_reg * scales.mean()`` (0.01 each) to the loss:
+    ``regularizer(splats)``.
+
+    Args:
+        cap_max: the count grows by ``grow_rate`` per step until this.
+        min_opacity: Gaussians with opacity <= this are dead and relocated (0.005).
+        grow_rate: the count is multiplied by (1 + grow_rate) per step (0.05).
+        noise_lr: means noise scale relative to the means' learning rate (5e5).
+        generator: torch.Generator for the sampling and the noise.
+    """
+
+    N_MAX = 51  # most copies one source is split into (the binomial table's size)
+
+    def __init__(self, cap_max: int = 1_000_000, *, min_opacity: float = 0.005, grow_rate: float = 0.05,
+                 noise_lr: float = 5e5, opacity_reg: float = 0.01, scale_reg: float = 0.01,
+                 generator: Optional[torch.Generator] = None):
+        self.cap_max = int(cap_max)
+        self.min_opacity = float(min_opacity)
+        self.grow_rate = float(grow_rate)
+        self.noise_lr = float(noise_lr)
+        self.opacity_reg = float(opacity_reg)
+        self.scale_reg = float(scale_reg)
+        self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
+        nm = self.N_MAX
+        self._binoms = torch.tensor([[math.comb(i, k) if k <= i else 0 for k in range(nm)]
+                                     for i in range(nm)], dtype=torch.float64)
+
+    def regularizer(self, splats: Splats) -> torch.Tensor:
+        return (self.opacity_reg * splats.opacities.abs().mean()
+                + self.scale_reg * splats.scales.abs().mean())
+
+    def _relocation(self, opac: torch.Tensor, scales: torch.Tensor, ratio: torch.Tensor):
+        """Opacities and scales of each of ``ratio`` copies so they render like the source (eq. 9)."""
+        o = opac.to(torch.float64)
+        r = ratio.clamp(1, self.N_MAX).to(torch.float64)
+        new_o = 1.0 - torch.pow(1.0 - o, 1.0 / r)
+        nm = self.N_MAX
+        i = torch.arange(1, nm + 1, dtype=torch.float64)            # i = 1..n
+        k = torch.arange(nm, dtype=torch.float64)                   # k = 0..i-1
+        coeff = self._binoms[:nm, :nm] * ((-1.0) ** k) / torch.sqrt(k + 1)      # [i-1, k]
+        valid = (k[None, :] <= (i[:, None] - 1))                                # [i, k]
+        powk = torch.pow(new_o[:, None], k[None, :] + 1)                        # [M, k]
+        per_i = (powk @ (coeff * valid).T)                                      # [M, i]
+        use_i = i[None, :] <= r[:, None]
+        denom = (per_i * use_i).sum(-1)
+        new_s = (o / denom)[:, None] * scales.to(torch.float64)
+        new_o = new_o.clamp(self.min_opacity, 1.0 - 1e-6)
+        return new_o.to(opac.dtype), new_s.to(scales.dtype)
+
+    def _sample(self, weights: torch.Tensor, n: int) -> torch.Tensor:
+        w = weights.to(torch.float64)
+        if not bool((w > 0).any()):
+            w = torch.ones_like(w)
+        return torch.multinomial(w, n, replacement=True, generator=self.generator)
+
+    def _update_sources(self, splats, optimizer, src: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        n = len(splats)
+        ratio = torch.bincount(src, minlength=n)[src] + 1
+        with torch.no_grad():
+            op, sc = self._relocation(splats.opacities.detach()[src], splats.scales.detach()[src], ratio)
+            logits = torch.log(op) - torch.log1p(-op)
+            log_s = torch.log(sc)
+            splats.opacity_logits.data[src] = logits
+            splats.log_scales.data[src] = log_s
+        for name in PARAM_NAMES:
+            _zero_state_rows(optimizer, getattr(splats, name), src)
+        return logits, log_s
+
+    def step(self, splats: Splats, optimizer: Optional[torch.optim.Optimizer]) -> Dict[str, int]:
+        n = len(splats)
+        with torch.no_grad():
+            opac = splats.opacities.detach()
+            dead = torch.nonzero(opac <= self.min_opacity).flatten()
+            alive = opac > self.min_opacity
+        n_reloc = 0
+        if dead.numel() and bool(alive.any()):
+            src = self._sample(torch.where(alive, opac, torch.zeros_like(opac)), int(dead.numel()))
+            self._update_sources(splats, optimizer, src)
+            with torch.no_grad():
+                for name in PARAM_NAMES:
+                    getattr(splats, name).data[dead] = getattr(splats, name).data[src]
+            for name in PARAM_NAMES:
+                _zero_state_rows(optimizer, getattr(splats, name), dead)
+            n_reloc = int(dead.numel())
+        n_target = min(self.cap_max, int((1.0 + self.grow_rate) * n))
+        n_add = max(0, n_target - n)
+        if n_add and n:
+            with torch.no_grad():
+                src = self._sample(splats.opacities.detach(), n_add)
+            self._update_sources(splats, optimizer, src)
+            new = {k: v.detach()[src].clone() for k, v in splats.params().items()}
+            edit_splats(splats, optimizer, torch.arange(n), new)
+        return {"before": n, "relocated": n_reloc, "added": n_add if n else 0, "after": len(splats)}
+
+    def inject_noise(self, splats: Splats, lr_means: float) -> None:
+        """means += lr * noise_lr * sigmoid(100 (1 - opacity - 0.995)) * Sigma eps, eps ~ N(0, I)."""
+        with torch.no_grad():
+            op = splats.opacities.detach()
+            gate = torch.sigmoid(100.0 * ((1.0 - op) - (1.0 - self.min_opacity)))
+            R = quat_to_rotmat(splats.quats.detach())
+            s2 = torch.exp(2 * splats.log_scales.detach())
+            cov = R @ torch.diag_embed(s2) @ R.transpose(-1, -2)
+            eps = torch.randn(splats.means.shape, generator=self.generator, dtype=torch.float64)
+            eps = eps.to(splats.means.dtype) * (gate * lr_means * self.noise_lr)[:, None]
+            splats.means.add_(torch.einsum("nij,nj->ni", cov, eps))
+
+
+# -------------------------------------------------------------------- PLY
+def ply_field_names(sh_degree: int) -> list:
+    """The 3DGS vertex properties, in order (62 for degree 3)."""
+    n_rest = 3 * ((sh_degree + 1) ** 2 - 1)
+    return (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+            + [f"f_rest_{i}" for i in range(n_rest)]
+            + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
+
+
+def save_ply(splats: Splats, path: Union[str, os.PathLike]) -> None:
+    """Write the 3DGS PLY (binary little endian, float32 vertex properties), atomically.
+
+    Layout as the original 3DGS exporter: x y z, nx ny nz (zeros), f_dc_0..2, f_rest_* channel-major
+    (all of R's higher coefficients, then G's, then B's), opacity (the logit), scale_0..2 (log),
+    rot_0..3 (w, x, y, z, as stored). The file is written to a temporary file in the same folder and
+    moved over ``path`` with os.replace, so a reader never sees a partial file.
+    """
+    path = os.fspath(path)
+    n = len(splats)
+    with torch.no_grad():
+        f_dc = splats.sh0.detach().transpose(1, 2).reshape(n, 3)
+        f_rest = splats.shN.detach().transpose(1, 2).reshape(n, 3 * splats.shN.shape[1])
+        cols = [splats.means.detach(), torch.zeros(n, 3, dtype=splats.means.dtype), f_dc, f_rest,
+                splats.opacity_logits.detach()[:, None], splats.log_scales.detach(), splats.quats.detach()]
+        data = torch.cat([c.to(torch.float32) for c in cols], 1).numpy().astype("<f4", copy=False)
+    names = ply_field_names(splats.sh_degree)
+    assert data.shape[1] == len(names)
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {n}\n"
+              + "".join(f"property float {name}\n" for name in names)
+              + "end_header\n").encode("ascii")
+    folder = os.path.dirname(os.path.abspath(path))
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(header)
+            f.write(np.ascontiguousarray(data).tobytes())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def load_ply(path: Union[str, os.PathLike], dtype: torch.dtype = torch.float32) -> Splats:
+    """Read a 3DGS PLY (binary little endian; the vertex element first, scalar properties).
+
+    Properties are found by name, so files with extra properties or other orders load too; the SH
+    degree follows from the number of f_rest_* properties (0, 9, 24 or 45). Normals are ignored.
+    """
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise ValueError(f"{path}: not a PLY file")
+        fmt = None
+        elements = []  # (name, count, [(prop, type)])
+        while True:
+            line = f.readline()
+            if not line:
+                raise ValueError(f"{path}: no end_header")
+            words = line.decode("ascii", errors="replace").split()
+            if not words or words[0] in ("comment", "obj_info"):
+                continue
+            if words[0] == "end_header":
+                break
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                elements.append((words[1], int(words[2]), []))
+            elif words[0] == "property":
+                if not elements:
+                    raise ValueError(f"{path}: property before any element")
+                if words[1] == "list":
+                    raise ValueError(f"{path}: list properties are not supported ({line!r})")
+                if words[1] not in _PLY_TYPES:
+                    raise ValueError(f"{path}: unknown property type {words[1]!r}")
+                elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
+        if fmt != "binary_little_endian":
+            raise ValueError(f"{path}: only binary_little_endian PLY is supported, got {fmt!r}")
+        if not elements or elements[0][0] != "vertex":
+            raise ValueError(f"{path}: the first element must be 'vertex'")
+        _, n, props = elements[0]
+        dt = np.dtype([(name, "<" + t) for name, t in props])
+        raw = f.read(dt.itemsize * n)
+        if len(raw) != dt.itemsize * n:
+            raise ValueError(f"{path}: truncated: {n} vertices need {dt.itemsize * n} bytes, got {len(raw)}")
+    v = np.frombuffer(raw, dtype=dt, count=n)
+    have = set(dt.names)
+    n_rest = sum(1 for name in have if name.startswith("f_rest_"))
+    if n_rest % 3 != 0:
+        raise ValueError(f"{path}: {n_rest} f_rest properties is not a multiple of 3")
+    degree = _degree_of(n_rest // 3 + 1)
+    need = [x for x in ply_field_names(degree) if x not in ("nx", "ny", "nz")]
+    missing = [x for x in need if x not in have]
+    if missing:
+        raise ValueError(f"{path}: missing properties {missing}")
+
+    def cols(names: Sequence[str]) -> torch.Tensor:
+        arr = np.stack([np.asarray(v[name], dtype=np.float64) for name in names], -1) if names \
+            else np.zeros((n, 0))
+        return torch.from_numpy(arr.reshape(n, len(names))).to(dtype)
+
+    k1 = n_rest // 3
+    means = cols(["x", "y", "z"])
+    sh0 = cols(["f_dc_0", "f_dc_1", "f_dc_2"]).reshape(n, 1, 3)
+    shN = cols([f"f_rest_{i}" for i in range(n_rest)]).reshape(n, 3, k1).transpose(1, 2)
+    logits = cols(["opacity"]).reshape(n)
+    log_scales = cols(["scale_0", "scale_1", "scale_2"])
+    quats = cols(["rot_0", "rot_1", "rot_2", "rot_3"])
+    return Splats(means, log_scales, quats, logits, sh0, shN.contiguous())
