@@ -99,12 +99,19 @@ def demo_splats(seed: int = 0) -> dict:
 
 
 def demo_cameras() -> list[np.ndarray]:
-    """The true world-to-camera poses: a ring around the still life, slightly bobbing."""
+    """The true world-to-camera poses: a ring around the still life at two heights, with some
+    roll. (A single ring at one height would leave fy nearly unobservable: a vertical stretch of
+    the scene would mimic it.)"""
     poses = []
     for i in range(NUM_IMAGES):
         a = 2 * math.pi * i / NUM_IMAGES
-        eye = (4.2 * math.cos(a) + 0.4, -1.4 - 0.3 * math.sin(3 * a), 4.2 * math.sin(a) + 0.3)
-        poses.append(_look_at(eye, (0.4, -0.45, 0.35)))
+        high = i % 2 == 1
+        eye = (4.0 * math.cos(a) + 0.4, -2.9 if high else -0.9, 4.0 * math.sin(a) + 0.3)
+        T = _look_at(eye, (0.4, -0.45, 0.35))
+        roll = math.radians(12.0 * (1 if i % 4 < 2 else -1))
+        Rz = np.array([[math.cos(roll), -math.sin(roll), 0], [math.sin(roll), math.cos(roll), 0], [0, 0, 1]])
+        T[:3, :] = Rz @ T[:3, :]
+        poses.append(T)
     return poses
 
 
