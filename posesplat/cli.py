@@ -18,6 +18,7 @@ import json
 import os
 import platform
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -55,9 +56,42 @@ def _refine_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="random seed (optim.seed)")
     p.add_argument("--threads", type=int, help="kernel threads (optim.threads; 0 = all cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--no-rerun", action="store_true", help="do not write refine.rrd")
+    p.add_argument("--no-rerun", action="store_true", help="do not write out/refine.rrd")
+    p.add_argument("--rerun", nargs="+", metavar=("MODE", "ADDR"),
+                   help="'spawn' opens the Rerun viewer live, 'connect [ADDR]' streams to a running one "
+                        "(out/refine.rrd is written as well unless --no-rerun)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT.checkpoint.pt (written every run.checkpoint_every steps and "
+                        "on SIGINT/SIGTERM); the result equals an uninterrupted run's")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
+
+
+def checkpoint_path(out: Path) -> Path:
+    return out.with_name(out.name + ".checkpoint.pt")
+
+
+def _save_checkpoint(path: Path, refiner, cfg_dict: dict) -> None:
+    import torch
+
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"config": cfg_dict, "refiner": refiner.state_dict()}, tmp)
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: Path, cfg_dict: dict) -> dict:
+    import torch
+
+    if not path.is_file():
+        raise InputError(path, "no checkpoint to resume from")
+    try:
+        ck = torch.load(path, weights_only=True)  # never unpickles arbitrary objects
+    except Exception as e:
+        raise InputError(path, f"cannot read the checkpoint ({type(e).__name__})") from None
+    if ck.get("config") != cfg_dict:
+        raise InputError(path, "the checkpoint was written with another configuration; resume with the same "
+                               "--config and --set options")
+    return ck["refiner"]
 
 
 def _check_out(out: Path) -> Path:
@@ -112,12 +146,13 @@ def _progress(cfg, quiet: bool):
 
 
 def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False, rerun: bool = True,
-               reference: Optional[Path] = None) -> dict:
+               rerun_live: Optional[Sequence[str]] = None, reference: Optional[Path] = None,
+               resume: bool = False) -> dict:
     """Load, refine, write ``out/{sparse/0, splats.ply, report.json, config.yaml}``; returns the report."""
-    from .config import dump_yaml
+    from .config import dump_yaml, to_dict
     from .gaussians import save_ply
-    from .refine import Refiner
-    from .scene import Scene, write_refined_model
+    from .refine import Interrupted, Refiner
+    from .scene import Scene, load_model, write_refined_model
 
     t_start = time.perf_counter()
     _check_out(out)
@@ -125,10 +160,32 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
     stage = _staging(out)
     try:
         update, bar = _progress(cfg, quiet)
-        refiner = Refiner(scene, cfg, progress=update)
-        result = refiner.run()
+        logger = None
+        if (rerun and cfg.rerun.enabled) or rerun_live:
+            from .viz import RerunLogger
+
+            ref_rec = load_model(reference)[0] if reference is not None else None
+            logger = RerunLogger(scene, cfg, save_path=stage / "refine.rrd" if (rerun and cfg.rerun.enabled) else None,
+                                 live=rerun_live, reference=ref_rec)
+        refiner = Refiner(scene, cfg, progress=update, on_step=logger.on_step if logger else None)
+        ckpt, cfg_dict = checkpoint_path(out), to_dict(cfg)
+        if resume:
+            refiner.load_state_dict(_load_checkpoint(ckpt, cfg_dict))
+            if bar is not None:
+                bar.update(refiner.step)
+        previous = {sig: signal.signal(sig, lambda *_: refiner.request_stop())
+                    for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            result = refiner.run(checkpoint=lambda r: _save_checkpoint(ckpt, r, cfg_dict))
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
         if bar is not None:
             bar.close()
+        if logger is not None:
+            logger.finish(refiner, result)
+            logger.close()
+            result.report["time_s"]["logging"] = logger.time_s
         write_refined_model(scene, result.viewmats, result.intrinsics, stage / "sparse" / "0",
                             fmt=scene.model_format)
         save_ply(result.splats, stage / "splats.ply")
@@ -138,7 +195,6 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
                            "num_images": len(scene), "num_cameras": len(scene.cameras)}
         if reference is not None:
             from .metrics import pose_errors
-            from .scene import load_model
 
             ref, _ = load_model(reference)
             inp, _ = load_model(model)
@@ -150,6 +206,7 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
                                  "threads": cfg.optim.threads or os.cpu_count()}
         _write_json(stage / "report.json", report)
         _publish(stage, out)
+        ckpt.unlink(missing_ok=True)
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
@@ -179,6 +236,7 @@ def _print_comparison(report: dict) -> None:
 
 def main_refine(argv: Sequence[str]) -> int:
     from .config import apply_overrides, load_config
+    from .refine import Interrupted
 
     p = _refine_parser()
     a = p.parse_args(argv)
@@ -206,7 +264,15 @@ def main_refine(argv: Sequence[str]) -> int:
         if a.threads is not None:
             overrides.append(f"optim.threads={a.threads}")
         cfg = apply_overrides(load_config(a.config), overrides)
-        report = run_refine(model, images, out, cfg, quiet=a.quiet, rerun=not a.no_rerun, reference=reference)
+        if a.rerun and a.rerun[0] not in ("spawn", "connect"):
+            p.error(f"--rerun takes 'spawn' or 'connect [ADDR]', got {a.rerun[0]!r}")
+        try:
+            report = run_refine(model, images, out, cfg, quiet=a.quiet, rerun=not a.no_rerun,
+                                rerun_live=a.rerun, reference=reference, resume=a.resume)
+        except Interrupted as e:
+            print(f"refine-cameras: {e}; checkpoint {checkpoint_path(out)} written, no output; "
+                  "run the same command with --resume to continue", file=sys.stderr)
+            return 130
         if not a.quiet:
             _print_comparison(report)
             print(f"wrote {out}/ (sparse/0, splats.ply, report.json, config.yaml) in "

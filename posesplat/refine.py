@@ -26,6 +26,10 @@ from .render import render, set_num_threads
 from .scene import Scene, points3d
 
 
+class Interrupted(Exception):
+    """The run was asked to stop (SIGINT/SIGTERM); a checkpoint was written first."""
+
+
 class NumericalError(RuntimeError):
     """The optimisation produced NaN/inf repeatedly; the message names the image and the step."""
 
@@ -153,6 +157,9 @@ class Refiner:
             self.densifier = None
         self.background = torch.zeros(3)
         self.step = 0
+        self.elapsed = 0.0
+        self.order: list[int] = []
+        self._stop = False
         self.skipped: list[dict] = []
         self.history: list[dict] = []
         self.warmup_eval: Optional[dict] = None
@@ -280,27 +287,89 @@ class Refiner:
         return {"loss": float(np.mean(losses)), "psnr": float(np.mean(psnrs)),
                 "per_image_psnr": psnrs}
 
-    def run(self) -> RefineResult:
+    def run(self, *, checkpoint: Optional[Callable] = None) -> RefineResult:
+        """Train from ``self.step`` (0, or where a loaded checkpoint stopped) to the end.
+
+        ``checkpoint(refiner)`` is called every ``run.checkpoint_every`` steps and when
+        ``request_stop()`` was called (e.g. by a signal handler); a stop then raises
+        :class:`Interrupted` after the checkpoint is written.
+        """
         cfg = self.cfg
         n = len(self.scene)
-        t0 = time.perf_counter()
-        order: list[int] = []
-        for step in range(cfg.optim.steps):
+        t0 = time.perf_counter() - self.elapsed
+        every = cfg.run.checkpoint_every
+        while self.step < cfg.optim.steps:
+            step = self.step
             if step == cfg.cameras.warmup and self.warmup_eval is None:
                 self.warmup_eval = self.evaluate(refined=False)
-            if not order:
-                order = torch.randperm(n, generator=self.gen).tolist()
-            info = self.train_step(step, order.pop())
-            info["elapsed_s"] = time.perf_counter() - t0
+            if not self.order:
+                self.order = torch.randperm(n, generator=self.gen).tolist()
+            info = self.train_step(step, self.order.pop())
+            self.step = step + 1
+            self.elapsed = time.perf_counter() - t0
+            info["elapsed_s"] = self.elapsed
             if self.on_step is not None:
                 self.on_step(self, info)
             if self.progress is not None:
                 self.progress(info)
-            self.step = step + 1
-        train_s = time.perf_counter() - t0
+            if checkpoint is not None and (self._stop or (every and self.step % every == 0 and self.step < cfg.optim.steps)):
+                checkpoint(self)
+            if self._stop:
+                raise Interrupted(f"stopped at step {self.step} of {cfg.optim.steps}")
         if self.warmup_eval is None:
             self.warmup_eval = self.evaluate(refined=False)
-        return self.finish(train_s)
+        return self.finish(self.elapsed)
+
+    def request_stop(self) -> None:
+        """Ask the loop to write a checkpoint and stop after the current step (signal-safe)."""
+        self._stop = True
+
+    # --- checkpoints -------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything the loop needs to continue bit for bit: plain tensors, numbers, lists, dicts
+        (loadable with ``torch.load(weights_only=True)``)."""
+        d = self.densifier
+        dens = None
+        if isinstance(d, Densifier) and d.grad_accum is not None:
+            dens = {"grad_accum": d.grad_accum, "count": d.count, "max_radii": d.max_radii,
+                    "image_size": list(d.image_size) if d.image_size else None}
+        return {
+            "format": 1, "step": self.step, "elapsed": self.elapsed, "order": list(self.order),
+            "splats": {k: v.detach().clone() for k, v in self.splats.params().items()},
+            "opt": self.opt.state_dict(),
+            "cams": self.cams.state_dict(),
+            "cam_opt": self.cam_opt.state_dict() if self.cam_opt is not None else None,
+            "exposure": self.exposure.detach().clone() if self.exposure is not None else None,
+            "exp_opt": self.exp_opt.state_dict() if self.exposure is not None else None,
+            "densifier": dens,
+            "gen": self.gen.get_state(),
+            "skipped": self.skipped, "warmup_eval": self.warmup_eval,
+        }
+
+    def load_state_dict(self, st: dict) -> None:
+        if st.get("format") != 1:
+            raise ValueError("unknown checkpoint format")
+        self.splats = Splats(**{k: v for k, v in st["splats"].items()})
+        s = self.cfg.splats
+        lrs = {"means": s.lr_means, "log_scales": s.lr_scales, "quats": s.lr_quats,
+               "opacity_logits": s.lr_opacity, "sh0": s.lr_sh0, "shN": s.lr_shN}
+        self.opt = torch.optim.Adam(self.splats.param_groups(lrs, self.scene_scale), eps=1e-15)
+        self.opt.load_state_dict(st["opt"])
+        self.cams.load_state_dict(st["cams"])
+        if self.cam_opt is not None:
+            self.cam_opt.load_state_dict(st["cam_opt"])
+        if self.exposure is not None:
+            with torch.no_grad():
+                self.exposure.copy_(st["exposure"])
+            self.exp_opt.load_state_dict(st["exp_opt"])
+        if isinstance(self.densifier, Densifier) and st["densifier"] is not None:
+            dd = st["densifier"]
+            self.densifier.grad_accum, self.densifier.count = dd["grad_accum"], dd["count"]
+            self.densifier.max_radii = dd["max_radii"]
+            self.densifier.image_size = tuple(dd["image_size"]) if dd["image_size"] else None
+        self.gen.set_state(st["gen"])
+        self.step, self.elapsed, self.order = int(st["step"]), float(st["elapsed"]), list(st["order"])
+        self.skipped, self.warmup_eval = list(st["skipped"]), st["warmup_eval"]
 
     @torch.no_grad()
     def finish(self, train_s: float) -> RefineResult:
