@@ -20,6 +20,7 @@ splats:
   prune_opacity: 0.005    # prune Gaussians fainter than this
   max_gaussians: 150000   # upper bound on the number of Gaussians
   opacity_reset_every: 0  # reset opacities every N steps; 0 = never
+  learn_background: true  # a learned constant colour behind the splats (sky, walls beyond the points)
   lr_means: 1.6e-4        # learning rates (>= 0)
   lr_scales: 5.0e-3
   lr_quats: 1.0e-3

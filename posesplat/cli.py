@@ -202,8 +202,13 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
             report["against_reference"] = {"reference": str(reference), "before": _summary(pose_errors(inp, ref)),
                                            "after": _summary(pose_errors(outm, ref))}
         report["time_s"]["total"] = time.perf_counter() - t_start
+        import resource
+
         report["environment"] = {"python": platform.python_version(), "machine": platform.machine(),
                                  "threads": cfg.optim.threads or os.cpu_count()}
+        # ru_maxrss: kilobytes on Linux, bytes on macOS
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        report["peak_memory_mb"] = rss / (1 << 20 if sys.platform == "darwin" else 1 << 10)
         _write_json(stage / "report.json", report)
         _publish(stage, out)
         ckpt.unlink(missing_ok=True)

@@ -117,6 +117,7 @@ class SplatsConfig:
     prune_opacity: float = 0.005
     max_gaussians: int = 150000
     opacity_reset_every: int = 0  # 0 = never
+    learn_background: bool = True  # a learned constant colour behind the splats
     lr_means: float = 1.6e-4
     lr_scales: float = 5e-3
     lr_quats: float = 1e-3

@@ -133,9 +133,8 @@ class Refiner:
         else:
             self.hints = {}
         s = cfg.splats
-        lrs = {"means": s.lr_means, "log_scales": s.lr_scales, "quats": s.lr_quats,
-               "opacity_logits": s.lr_opacity, "sh0": s.lr_sh0, "shN": s.lr_shN}
-        self.opt = torch.optim.Adam(self.splats.param_groups(lrs, self.scene_scale), eps=1e-15)
+        self.background = torch.zeros(3, requires_grad=s.learn_background)
+        self.opt = self._splat_optimizer()
         self.base_lrs = [g["lr"] for g in self.opt.param_groups]
         c = cfg.cameras
         cam_lr = {"pose": c.lr_pose, "focal": c.lr_focal, "pp": c.lr_pp}
@@ -155,7 +154,6 @@ class Refiner:
                                            generator=self.gen)
         else:
             self.densifier = None
-        self.background = torch.zeros(3)
         self.step = 0
         self.elapsed = 0.0
         self.order: list[int] = []
@@ -163,6 +161,15 @@ class Refiner:
         self.skipped: list[dict] = []
         self.history: list[dict] = []
         self.warmup_eval: Optional[dict] = None
+
+    def _splat_optimizer(self) -> torch.optim.Adam:
+        s = self.cfg.splats
+        lrs = {"means": s.lr_means, "log_scales": s.lr_scales, "quats": s.lr_quats,
+               "opacity_logits": s.lr_opacity, "sh0": s.lr_sh0, "shN": s.lr_shN}
+        groups = self.splats.param_groups(lrs, self.scene_scale)
+        if s.learn_background:
+            groups.append({"params": [self.background], "lr": 1e-2, "name": "background"})
+        return torch.optim.Adam(groups, eps=1e-15)
 
     # --- one view ----------------------------------------------------------------------------
     def _target(self, index: int, factor: int) -> torch.Tensor:
@@ -215,7 +222,7 @@ class Refiner:
                 g["lr"] = lr * decay
 
     def _finite_grads(self) -> bool:
-        params = list(self.splats.parameters()) + list(self.cams.parameters())
+        params = list(self.splats.parameters()) + list(self.cams.parameters()) + [self.background]
         if self.exposure is not None:
             params.append(self.exposure)
         return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
@@ -336,6 +343,7 @@ class Refiner:
         return {
             "format": 1, "step": self.step, "elapsed": self.elapsed, "order": list(self.order),
             "splats": {k: v.detach().clone() for k, v in self.splats.params().items()},
+            "background": self.background.detach().clone(),
             "opt": self.opt.state_dict(),
             "cams": self.cams.state_dict(),
             "cam_opt": self.cam_opt.state_dict() if self.cam_opt is not None else None,
@@ -350,10 +358,9 @@ class Refiner:
         if st.get("format") != 1:
             raise ValueError("unknown checkpoint format")
         self.splats = Splats(**{k: v for k, v in st["splats"].items()})
-        s = self.cfg.splats
-        lrs = {"means": s.lr_means, "log_scales": s.lr_scales, "quats": s.lr_quats,
-               "opacity_logits": s.lr_opacity, "sh0": s.lr_sh0, "shN": s.lr_shN}
-        self.opt = torch.optim.Adam(self.splats.param_groups(lrs, self.scene_scale), eps=1e-15)
+        with torch.no_grad():
+            self.background.copy_(st["background"])
+        self.opt = self._splat_optimizer()
         self.opt.load_state_dict(st["opt"])
         self.cams.load_state_dict(st["cams"])
         if self.cam_opt is not None:
