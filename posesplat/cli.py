@@ -347,13 +347,17 @@ def main_eval(argv: Sequence[str]) -> int:
     p.add_argument("ref")
     p.add_argument("--json", help="write the errors as JSON here")
     p.add_argument("--md", help="write the markdown table here")
+    p.add_argument("--plot", metavar="PNG", help="write a PNG of the per-image rotation and translation errors here")
+    p.add_argument("--before", metavar="MODEL",
+                   help="with --plot: also draw MODEL's errors against REF (e.g. the input model) as 'before'")
     p.add_argument("--debug", action="store_true")
     a = p.parse_args(argv)
     try:
         pred, _ = load_model(a.pred)
         ref, _ = load_model(a.ref)
         err = pose_errors(pred, ref)
-    except InputError as e:
+        before = pose_errors(load_model(a.before)[0], ref) if a.before else None
+    except (InputError, ValueError) as e:  # ValueError: fewer than 3 images in common
         if a.debug:
             raise
         print(f"refine-cameras eval: error: {e}", file=sys.stderr)
@@ -364,6 +368,10 @@ def main_eval(argv: Sequence[str]) -> int:
         _write_json(Path(a.json), err)
     if a.md:
         Path(a.md).write_text(md + "\n")
+    if a.plot:
+        from .plots import plot_pose_errors
+
+        plot_pose_errors(err, Path(a.plot), before=before, title=f"{a.pred} vs {a.ref}")
     return 0
 
 

@@ -16,9 +16,12 @@ original)`` (after). ``<noise-tag>`` spells the level, e.g. ``rot1_trans0.01_foc
 
 Resuming: a cell whose ``report.json`` exists is reused, not rerun (a cell is published atomically,
 so an interrupted run leaves none half-written); a noisy model that exists is reused too (the
-perturbation is deterministic for its seed). A reused cell whose ``config.yaml`` differs from what
-its variant gives now (in ``data``, ``splats``, ``cameras`` or ``optim``, threads aside) is an
-error: delete that folder to rerun it, or choose another ``out``.
+perturbation is deterministic for its seed). A cell interrupted by SIGINT/SIGTERM leaves its
+checkpoint ``<variant>.checkpoint.pt`` beside its folder (see ``refine-cameras --resume``); the next
+run of the experiment resumes that cell from it (the checkpoint's config must match). A reused
+cell whose ``config.yaml`` differs from what its variant gives now (in ``data``, ``splats``,
+``cameras`` or ``optim``, threads aside) is an error: delete that folder to rerun it, or choose
+another ``out``. A failing cell stops the run (exit 2); the results files are written at the end.
 
 Results, over every finished cell of the whole grid (cells of other seeds finished by an earlier
 ``--only-seeds`` run included)::
@@ -235,8 +238,8 @@ def run_experiment(exp, *, seeds: Optional[Sequence[int]] = None, quiet: bool = 
     []). ``log`` receives one line per cell (default: print; nothing with ``quiet``)."""
     import json
 
-    from .cli import run_refine
-    from .refine import NumericalError
+    from .cli import checkpoint_path, run_refine
+    from .refine import Interrupted, NumericalError
 
     if log is None:
         log = print if dry_run or not quiet else (lambda s: None)
@@ -251,7 +254,7 @@ def run_experiment(exp, *, seeds: Optional[Sequence[int]] = None, quiet: bool = 
     if dry_run:
         stale = 0
         for i, cell in enumerate(todo):
-            status = "run"
+            status = "run (resume from its checkpoint)" if checkpoint_path(cell.dir).is_file() else "run"
             if cell.done:
                 try:
                     _check_reused_config(cell, configs[cell.variant])
@@ -277,11 +280,21 @@ def run_experiment(exp, *, seeds: Optional[Sequence[int]] = None, quiet: bool = 
         _ensure_noisy(cell, models)
         log(f"{head}: refining ...")
         t0 = time.perf_counter()
+        ckpt = checkpoint_path(cell.dir)
+        resume = ckpt.is_file()
+        if resume:
+            log(f"{head}: resuming from {ckpt}")
         try:
             run_refine(cell.noisy_dir, Path(cell.scene.images), cell.dir, cfg, quiet=quiet, rerun=rerun,
-                       reference=Path(cell.scene.model))
+                       reference=Path(cell.scene.model), resume=resume)
         except NumericalError as e:  # name the cell (an InputError names its file already)
             raise NumericalError(f"{cell.label}: {e}") from None
+        except Interrupted as e:
+            raise Interrupted(f"cell {cell.label} {e}; checkpoint {ckpt} written") from None
+        except InputError as e:
+            if resume and e.path == str(ckpt):
+                raise InputError(ckpt, f"{e.problem}; delete it to start cell {cell.label} afresh") from None
+            raise
         ran.add(cell.label)
         b = models.errors(cell.noisy_dir, Path(cell.scene.model))
         a = models.errors(cell.dir / "sparse" / "0", Path(cell.scene.model))
@@ -433,6 +446,7 @@ def _parse_seeds(text: str) -> list[int]:
 def main_experiment(argv: Sequence[str]) -> int:
     from .cli import _is_user_error
     from .config import load_experiment
+    from .refine import Interrupted
 
     a = _parser().parse_args(list(argv))
     try:
@@ -448,9 +462,13 @@ def main_experiment(argv: Sequence[str]) -> int:
             print(f"{len(rows)} of {len(plan(exp))} cells finished ({len(rows) - n_reused} run now) in "
                   f"{time.perf_counter() - t0:.0f} s; wrote " + ", ".join(str(p) for p in written))
         return 0
+    except Interrupted as e:  # SIGINT/SIGTERM during a refinement: its checkpoint was written
+        print(f"refine-cameras experiment: {e}; finished cells are kept: run the same command to "
+              "continue (the cell resumes from its checkpoint)", file=sys.stderr)
+        return 130
     except KeyboardInterrupt:
-        print("refine-cameras experiment: interrupted; finished cells are kept and will be reused",
-              file=sys.stderr)
+        print("refine-cameras experiment: interrupted; finished cells are kept: run the same command to "
+              "continue", file=sys.stderr)
         return 130
     except Exception as e:
         if a.debug or not _is_user_error(e):
