@@ -1,6 +1,7 @@
 #include "binning.h"
 
 #include <algorithm>
+#include <cstring>
 #include <cmath>
 #include <numeric>
 #include <stdexcept>
@@ -61,6 +62,39 @@ inline bool touches_tile(const Footprint& f, int tx, int ty, int width, int heig
   return m <= f.q * (1 + 1e-4) + 1e-6;
 }
 
+// Order-preserving unsigned key of a float / double (negative values too).
+inline uint32_t sort_key(float f) {
+  uint32_t u;
+  std::memcpy(&u, &f, sizeof u);
+  return (u & 0x80000000u) ? ~u : (u | 0x80000000u);
+}
+inline uint64_t sort_key(double f) {
+  uint64_t u;
+  std::memcpy(&u, &f, sizeof u);
+  return (u & 0x8000000000000000ull) ? ~u : (u | 0x8000000000000000ull);
+}
+
+// Stable LSD radix sort of ids by key (8-bit digits); equal keys keep their input order.
+template <typename K>
+void radix_sort(std::vector<K>& keys, std::vector<int32_t>& ids) {
+  const size_t n = keys.size();
+  std::vector<K> k2(n);
+  std::vector<int32_t> i2(n);
+  for (int shift = 0; shift < int(8 * sizeof(K)); shift += 8) {
+    size_t count[257] = {0};
+    for (size_t i = 0; i < n; ++i) ++count[((keys[i] >> shift) & 0xff) + 1];
+    if (count[((keys.empty() ? 0 : (keys[0] >> shift) & 0xff)) + 1] == n) continue;  // one digit
+    for (int d = 0; d < 256; ++d) count[d + 1] += count[d];
+    for (size_t i = 0; i < n; ++i) {
+      const size_t pos = count[(keys[i] >> shift) & 0xff]++;
+      k2[pos] = keys[i];
+      i2[pos] = ids[i];
+    }
+    keys.swap(k2);
+    ids.swap(i2);
+  }
+}
+
 }  // namespace
 
 template <typename T>
@@ -70,18 +104,29 @@ void bin_gaussians(int64_t n, const T* means2d, const T* conics, const T* extent
   out.tiles_x = (width + kTile - 1) / kTile;
   out.tiles_y = (height + kTile - 1) / kTile;
   const int ntiles = out.tiles_x * out.tiles_y;
-  std::vector<int32_t> counts(n + 1, 0);
-  auto for_tiles = [&](int64_t i, auto&& emit) {
-    Footprint f;
-    if (!footprint(i, means2d, conics, extents, opacities, radii, width, height, f)) return;
-    for (int ty = f.ty0; ty <= f.ty1; ++ty)
-      for (int tx = f.tx0; tx <= f.tx1; ++tx)
-        if (touches_tile(f, tx, ty, width, height)) emit(ty * out.tiles_x + tx);
-  };
+  // pass 1: the bounding rectangle of tiles bounds each Gaussian's count
+  std::vector<int64_t> bound_off(n + 1, 0);
+  std::vector<Footprint> fps(n);
+  parallel_for(n, 4096, [&](int64_t b, int64_t e) {
+    for (int64_t i = b; i < e; ++i) {
+      Footprint& f = fps[i];
+      bound_off[i + 1] = footprint(i, means2d, conics, extents, opacities, radii, width, height, f)
+                             ? int64_t(f.tx1 - f.tx0 + 1) * (f.ty1 - f.ty0 + 1) : 0;
+    }
+  });
+  for (int64_t i = 0; i < n; ++i) bound_off[i + 1] += bound_off[i];
+  // pass 2: the tiles each Gaussian's ellipse really reaches, into its bounded region
+  std::vector<int32_t> scratch(bound_off[n]);
+  std::vector<int32_t> counts(n, 0);
   parallel_for(n, 1024, [&](int64_t b, int64_t e) {
     for (int64_t i = b; i < e; ++i) {
+      if (bound_off[i + 1] == bound_off[i]) continue;
+      const Footprint& f = fps[i];
+      int32_t* dst = scratch.data() + bound_off[i];
       int32_t c = 0;
-      for_tiles(i, [&](int) { ++c; });
+      for (int ty = f.ty0; ty <= f.ty1; ++ty)
+        for (int tx = f.tx0; tx <= f.tx1; ++tx)
+          if (touches_tile(f, tx, ty, width, height)) dst[c++] = ty * out.tiles_x + tx;
       counts[i] = c;
     }
   });
@@ -93,34 +138,34 @@ void bin_gaussians(int64_t n, const T* means2d, const T* conics, const T* extent
     if (total >= INT32_MAX) throw std::length_error("too many tile intersections");
   }
   out.gauss_offsets[n] = int32_t(total);
-  std::vector<int32_t> tile_of(total);
-  parallel_for(n, 1024, [&](int64_t b, int64_t e) {
-    for (int64_t i = b; i < e; ++i) {
-      int32_t k = out.gauss_offsets[i];
-      for_tiles(i, [&](int t) { tile_of[k++] = t; });
-    }
-  });
-  // depth order of the Gaussians that touch a tile, ties broken by index
+  // depth order of the Gaussians that touch a tile, ties broken by index (the sort is stable)
+  using Key = decltype(sort_key(T(0)));
   std::vector<int32_t> order;
+  std::vector<Key> keys;
   order.reserve(n);
+  keys.reserve(n);
   for (int64_t i = 0; i < n; ++i)
-    if (counts[i] > 0) order.push_back(int32_t(i));
-  std::sort(order.begin(), order.end(), [&](int32_t a, int32_t b) {
-    return depths[a] < depths[b] || (depths[a] == depths[b] && a < b);
-  });
+    if (counts[i] > 0) {
+      order.push_back(int32_t(i));
+      keys.push_back(sort_key(depths[i]));
+    }
+  radix_sort(keys, order);
   // counting sort of entries by tile, visiting Gaussians front to back
   out.tile_offsets.assign(ntiles + 1, 0);
-  for (int64_t k = 0; k < total; ++k) ++out.tile_offsets[tile_of[k] + 1];
+  for (int64_t i = 0; i < n; ++i)
+    for (int32_t c = 0; c < counts[i]; ++c) ++out.tile_offsets[scratch[bound_off[i] + c] + 1];
   for (int t = 0; t < ntiles; ++t) out.tile_offsets[t + 1] += out.tile_offsets[t];
   std::vector<int32_t> cursor(out.tile_offsets.begin(), out.tile_offsets.end() - 1);
   out.gauss_ids.resize(total);
   out.slot_of.resize(total);
-  for (int32_t g : order)
-    for (int32_t k = out.gauss_offsets[g]; k < out.gauss_offsets[g + 1]; ++k) {
-      const int32_t pos = cursor[tile_of[k]]++;
+  for (int32_t g : order) {
+    const int32_t* tiles = scratch.data() + bound_off[g];
+    for (int32_t c = 0; c < counts[g]; ++c) {
+      const int32_t pos = cursor[tiles[c]]++;
       out.gauss_ids[pos] = g;
-      out.slot_of[k] = pos;
+      out.slot_of[out.gauss_offsets[g] + c] = pos;
     }
+  }
 }
 
 template void bin_gaussians<float>(int64_t, const float*, const float*, const float*, const float*,
