@@ -39,6 +39,7 @@ cameras:
   lr_pose: 0.05           # Adam steps; with `condition`, in pixels a step moves the points
   lr_focal: 0.05
   lr_pp: 0.05
+  intrinsics_momentum: 0.9  # Adam beta1 of the focal and principal-point steps (shared, weakly observable)
   condition: true         # scale steps so a unit step moves points ~1 px for every parameter
   lr_decay: 0.1           # final lr / initial lr of the exponential schedule, all groups, in (0, 1]
 

@@ -158,6 +158,7 @@ class CamerasConfig:
     lr_pose: float = 0.05  # Adam step; with condition=true, in pixels of point motion
     lr_focal: float = 0.05
     lr_pp: float = 0.05
+    intrinsics_momentum: float = 0.9  # Adam beta1 of the focal and principal-point steps
     condition: bool = True  # scale steps so a unit step moves points ~1 px for every parameter
     lr_decay: float = 0.1  # final lr / initial lr (exponential schedule), all groups
 
@@ -171,6 +172,7 @@ class CamerasConfig:
                 c.fail(f"fixed_cameras[{i}]", f"must be a COLMAP camera id >= 1, got {cam}")
         c.unique("fixed_cameras")
         c.at_least("warmup", 0)
+        c.between("intrinsics_momentum", 0.0, 0.9999)
         for name in ("lr_pose", "lr_focal", "lr_pp"):
             c.at_least(name, 0.0)
         c.between("lr_decay", 0.0, 1.0, lo_open=True)

@@ -138,7 +138,10 @@ class Refiner:
         self.base_lrs = [g["lr"] for g in self.opt.param_groups]
         c = cfg.cameras
         cam_lr = {"pose": c.lr_pose, "focal": c.lr_focal, "pp": c.lr_pp}
-        groups = [dict(g, lr=cam_lr[g["name"]]) for g in self.cams.param_groups()]
+        # intrinsics are shared by many images and weakly observable (pp ~ rotation, focal ~ depth):
+        # a long momentum averages their per-image gradients over ~an epoch before stepping
+        betas = {"pose": (0.9, 0.999), "focal": (c.intrinsics_momentum, 0.999), "pp": (c.intrinsics_momentum, 0.999)}
+        groups = [dict(g, lr=cam_lr[g["name"]], betas=betas[g["name"]]) for g in self.cams.param_groups()]
         self.cam_opt = torch.optim.Adam(groups) if groups else None
         self.cam_base_lrs = [g["lr"] for g in groups]
         self.exposure = None
@@ -245,7 +248,7 @@ class Refiner:
             loss = loss + self.densifier.regularizer(self.splats)
         self._zero_grad()
         loss.backward()
-        info = {"step": step, "image": index, "loss": float(loss), "factor": factor, "sh_degree": degree}
+        info = {"step": step, "image": index, "loss": float(loss.detach()), "factor": factor, "sh_degree": degree}
         if not (math.isfinite(info["loss"]) and self._finite_grads()):
             # a bad step is rejected, not taken; many in a row stop the run with a diagnosis
             self.skipped.append({"step": step, "image": self.scene.images[index].name})
