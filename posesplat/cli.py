@@ -167,24 +167,28 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
             ref_rec = load_model(reference)[0] if reference is not None else None
             logger = RerunLogger(scene, cfg, save_path=stage / "refine.rrd" if (rerun and cfg.rerun.enabled) else None,
                                  live=rerun_live, reference=ref_rec)
-        refiner = Refiner(scene, cfg, progress=update, on_step=logger.on_step if logger else None)
-        ckpt, cfg_dict = checkpoint_path(out), to_dict(cfg)
-        if resume:
-            refiner.load_state_dict(_load_checkpoint(ckpt, cfg_dict))
-            if bar is not None:
-                bar.update(refiner.step)
-        previous = {sig: signal.signal(sig, lambda *_: refiner.request_stop())
-                    for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
-            result = refiner.run(checkpoint=lambda r: _save_checkpoint(ckpt, r, cfg_dict))
+            refiner = Refiner(scene, cfg, progress=update, on_step=logger.on_step if logger else None)
+            ckpt, cfg_dict = checkpoint_path(out), to_dict(cfg)
+            if resume:
+                refiner.load_state_dict(_load_checkpoint(ckpt, cfg_dict))
+                if bar is not None:
+                    bar.update(refiner.step)
+            previous = {sig: signal.signal(sig, lambda *_: refiner.request_stop())
+                        for sig in (signal.SIGINT, signal.SIGTERM)}
+            try:
+                result = refiner.run(checkpoint=lambda r: _save_checkpoint(ckpt, r, cfg_dict))
+            finally:
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
+            if bar is not None:
+                bar.close()
+            if logger is not None:
+                logger.finish(refiner, result)
         finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-        if bar is not None:
-            bar.close()
+            if logger is not None:
+                logger.close()
         if logger is not None:
-            logger.finish(refiner, result)
-            logger.close()
             result.report["time_s"]["logging"] = logger.time_s
         write_refined_model(scene, result.viewmats, result.intrinsics, stage / "sparse" / "0",
                             fmt=scene.model_format)
@@ -254,7 +258,13 @@ def main_refine(argv: Sequence[str]) -> int:
 
             out = Path(a.out or "out/demo")
             _check_out(out)
-            scene_dir = Path(tempfile.gettempdir()) / "posesplat-demo-scene"
+            import hashlib
+
+            from . import demo
+
+            # keyed by the generator's source, so a changed demo is never served stale
+            tag = hashlib.sha256(Path(demo.__file__).read_bytes()).hexdigest()[:12]
+            scene_dir = Path(tempfile.gettempdir()) / f"posesplat-demo-scene-{tag}"
             if not (scene_dir / "sparse" / "0").is_dir():
                 print(f"building the demo scene in {scene_dir} ...", file=sys.stderr)
                 make_demo(scene_dir)

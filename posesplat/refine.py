@@ -39,6 +39,7 @@ class RefineResult:
     viewmats: dict  # image id -> refined T_cw (4x4 float64 numpy), in the input's frame and scale
     intrinsics: dict  # camera id -> refined (fx, fy, cx, cy) at full resolution
     splats: Splats  # in the same frame as the refined cameras
+    background: torch.Tensor = None  # [3] the learned (or fixed) background colour
     report: dict = field(default_factory=dict)
 
 
@@ -383,6 +384,9 @@ class Refiner:
 
     @torch.no_grad()
     def finish(self, train_s: float) -> RefineResult:
+        """Evaluate, remove the similarity gauge and build the result. The splats are moved with
+        the gauge (into the input's frame) but ``self.cams`` is not: render from
+        ``RefineResult.viewmats`` afterwards, not with ``render_view``."""
         scene = self.scene
         final = self.evaluate(refined=True)
         input_cams = self.evaluate(refined=False)
@@ -429,4 +433,5 @@ class Refiner:
             "conditioning_px_per_unit": self.hints,
             "time_s": {"train": train_s},
         }
-        return RefineResult(viewmats=viewmats, intrinsics=intrinsics, splats=self.splats, report=report)
+        return RefineResult(viewmats=viewmats, intrinsics=intrinsics, splats=self.splats,
+                            background=self.background.detach().clone(), report=report)

@@ -23,13 +23,15 @@ and ``optim.steps`` (one past the last training step) for the final state that `
 ``images/<name>/photo``                 the photo, static (it does not change)
 ``images/<name>/render``                the render with the refined camera, at each logged step
 ``images/<name>/error``                 |render - photo| (mean over RGB) as a heat map, 0..0.25
-``scalars/loss``, ``scalars/psnr``      every step (training image), ``scalars/gaussians`` too
+``scalars/loss``, ``scalars/psnr``      every step (training image), ``scalars/gaussians`` too;
+                                        buffered, sent as columns at each logged step
 ``scalars/lr/splats/<group>``           learning rates at each logged step (``scalars/lr/cameras/
                                         <group>`` for pose, focal, pp)
 ``scalars/intrinsics/<cid>/{fx,fy,cx,cy}``  refined full-resolution intrinsics, each logged step
 ``scalars/corrections/rotation_deg/<name>``  per image: rotation of the correction (degrees) and
 ``scalars/corrections/center_shift/<name>``  the camera centre's move (scene units), from
-                                        ``cams.viewmats()`` against ``cams.viewmats0``
+                                        ``cams.viewmats()`` against ``cams.viewmats0``; the final
+                                        values are report.json's (after the gauge removal)
 ``summary/rotation_deg``,               ``BarChart`` of the final per-image corrections (as in
 ``summary/center_shift``                report.json), in scene image order, at the final step
 ``summary/table``                       the same as a markdown table, at the final step
@@ -57,9 +59,7 @@ import rerun as rr
 import torch
 import torch.nn.functional as F
 
-__all__ = ["RerunLogger", "main_view", "ENTITY_ROOTS"]
-
-ENTITY_ROOTS = ("world", "images", "scalars", "summary")
+__all__ = ["RerunLogger", "main_view", "notebook_show", "recording_path"]
 
 INITIAL_COLOR = (150, 150, 150)
 REFINED_COLOR = (255, 130, 0)
@@ -109,8 +109,7 @@ class RerunLogger:
     ``["spawn"]`` (start a viewer and stream to it) or ``["connect", ADDR]`` (stream to a running
     viewer at the gRPC URL ADDR, Rerun's default ``rerun+http://127.0.0.1:9876/proxy`` without
     one); both may be given at once. ``reference``: a ``pycolmap.Reconstruction`` whose cameras
-    are shown beside the input's. With no sink at all the data stays in memory (for
-    ``notebook_show``).
+    are shown beside the input's. With no sink at all the data stays in memory.
     """
 
     def __init__(self, scene, cfg, *, save_path=None, live: Optional[Sequence[str]] = None,
@@ -128,6 +127,7 @@ class RerunLogger:
         self._names = [rr.escape_entity_path_part(im.name) for im in scene.images]
         self._cam_ids = sorted(scene.cameras)
         self._photos_logged: set[int] = set()
+        self._pending: dict[str, tuple[list, list]] = {}
         n = len(scene)
         k = min(int(cfg.rerun.images), n)
         self.image_indices = sorted({int(round(x)) for x in np.linspace(0, n - 1, k)}) if k > 0 else []
@@ -170,7 +170,8 @@ class RerunLogger:
                 _warn(f"cannot start the Rerun viewer ({e})")
             return _DEFAULT_URL
         if mode == "connect":
-            return live[1] if len(live) > 1 and live[1] else _DEFAULT_URL
+            addr = live[1] if len(live) > 1 and live[1] else _DEFAULT_URL
+            return addr if "://" in addr else f"rerun+http://{addr}/proxy"  # HOST:PORT is fine too
         raise ValueError(f"live must be None, ['spawn'] or ['connect', ADDR], got {list(live)!r}")
 
     @contextmanager
@@ -241,20 +242,37 @@ class RerunLogger:
 
     # --- the hooks -----------------------------------------------------------------------------
     def on_step(self, refiner, info: dict) -> None:
-        """The Refiner's ``on_step``: scalars every step, cameras and images every ``rerun.every``."""
+        """The Refiner's ``on_step``: scalars every step (buffered, sent in columns at each logged
+        step), cameras, learning rates, corrections and images every ``rerun.every`` steps."""
         with self._timed():
-            rr, rec = self.rr, self.rec
             step = int(info["step"])
-            rec.set_time("step", sequence=step)
-            rec.log("scalars/loss", rr.Scalars(float(info["loss"])))
-            if "psnr" in info and math.isfinite(info["psnr"]):
-                rec.log("scalars/psnr", rr.Scalars(float(info["psnr"])))
+            self._buffer("scalars/loss", step, info["loss"])
+            if "psnr" in info:
+                self._buffer("scalars/psnr", step, info["psnr"])
             if "gaussians" in info:
-                rec.log("scalars/gaussians", rr.Scalars(float(info["gaussians"])))
+                self._buffer("scalars/gaussians", step, info["gaussians"])
             if step % self.every == 0 or step == self.steps - 1:
+                self.rec.set_time("step", sequence=step)
                 self.logged_steps.append(step)
+                self._send_buffered()
                 self._log_state(refiner)
                 self._log_images(refiner)
+
+    def _buffer(self, path: str, step: int, value) -> None:
+        v = float(value)
+        if math.isfinite(v):
+            steps, values = self._pending.setdefault(path, ([], []))
+            steps.append(step)
+            values.append(v)
+
+    def _send_buffered(self) -> None:
+        """Send the per-step scalars gathered since the last call, one column batch per entity
+        (a per-step ``log`` call costs more than a training step's share allows on small scenes)."""
+        for path, (steps, values) in self._pending.items():
+            if steps:
+                self.rec.send_columns(path, indexes=[rr.TimeColumn("step", sequence=np.asarray(steps, np.int64))],
+                                      columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
+        self._pending = {}
 
     @torch.no_grad()
     def _log_state(self, refiner) -> None:
@@ -307,7 +325,7 @@ class RerunLogger:
         if max(h, w) <= self.max_px:
             return img
         s = self.max_px / max(h, w)
-        size = (max(1, int(h * s)), max(1, int(w * s)))
+        size = (min(self.max_px, max(1, round(h * s))), min(self.max_px, max(1, round(w * s))))
         return F.interpolate(img.permute(2, 0, 1)[None], size=size, mode="area")[0].permute(1, 2, 0)
 
     @torch.no_grad()
@@ -330,6 +348,7 @@ class RerunLogger:
         and scale (after the gauge removal), intrinsics, corrections and their bar charts."""
         with self._timed():
             rr, rec = self.rr, self.rec
+            self._send_buffered()
             rec.set_time("step", sequence=self.steps)
             V = np.stack([np.asarray(result.viewmats[im.image_id], dtype=np.float64) for im in self.scene.images])
             self._log_cameras(V, {cid: list(result.intrinsics[cid]) for cid in self._cam_ids})
@@ -363,6 +382,7 @@ class RerunLogger:
         if self.closed:
             return
         with self._timed():
+            self._send_buffered()
             try:
                 self.rec.flush(timeout_sec=10.0)
             except Exception as e:  # a live viewer that went away; the file sink is flushed regardless
@@ -370,17 +390,6 @@ class RerunLogger:
             if self._has_sinks:  # drops the sinks: the file sink writes its footer
                 self.rec.disconnect()
             self.closed = True
-
-    def notebook_show(self, **kwargs) -> bool:
-        """Show the recording inline in a notebook; False (with a note) where that is unsupported."""
-        try:
-            self.rec.flush()
-            self.rec.notebook_show(**kwargs)
-            return True
-        except Exception as e:  # no rerun-notebook package, no frontend, headless kernel
-            print(f"(the inline Rerun viewer is unavailable here: {type(e).__name__}: {e}; "
-                  f"open the .rrd with `refine-cameras view OUT` instead)")
-            return False
 
     def __enter__(self) -> "RerunLogger":
         return self
@@ -398,6 +407,34 @@ def recording_path(out: str | Path) -> Path:
     """OUT/refine.rrd for a run folder; an .rrd path as given."""
     p = Path(out)
     return p if p.suffix == ".rrd" and not p.is_dir() else p / "refine.rrd"
+
+
+def notebook_show(path, *, width: Optional[int] = None, height: Optional[int] = None) -> bool:
+    """Show a saved recording (a run folder or an .rrd) inline in a Jupyter notebook.
+
+    Needs the ``rerun-notebook`` package (``pip install rerun-notebook``). Where it is missing,
+    or the widget cannot be made, prints one line saying so and returns False instead of raising,
+    so a headless run of a notebook goes on. Does not block: without a frontend the data is only
+    queued.
+    """
+    path = recording_path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no recording there")
+    try:
+        import rerun_notebook  # noqa: F401
+    except ImportError:
+        print(f"(no inline Rerun viewer here: the rerun-notebook package is not installed; "
+              f"open the recording with `refine-cameras view {path}`)")
+        return False
+    try:
+        rec = rr.RecordingStream("posesplat-notebook")
+        rec.notebook_show(width=width, height=height)  # a widget bound to this stream
+        rec.log_file_from_path(path)  # forwards the saved recording (its own id) to the widget
+        return True
+    except Exception as e:
+        print(f"(no inline Rerun viewer here: {type(e).__name__}: {e}; "
+              f"open the recording with `refine-cameras view {path}`)")
+        return False
 
 
 def _viewer_command(path: Path) -> list[str]:

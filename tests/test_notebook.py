@@ -1,0 +1,43 @@
+"""notebooks/walkthrough.ipynb runs end to end, headless, in under 3 minutes."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import nbformat
+from nbclient import NotebookClient
+
+NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "walkthrough.ipynb"
+BUDGET_S = 180
+
+
+def _text(nb) -> str:
+    out = []
+    for cell in nb.cells:
+        for o in cell.get("outputs", []):
+            if o.get("output_type") == "stream":
+                out.append(o.get("text", ""))
+            elif "text/plain" in o.get("data", {}):
+                out.append(o["data"]["text/plain"])
+    return "\n".join(out)
+
+
+def test_walkthrough_runs(tmp_path, monkeypatch):
+    monkeypatch.setenv("TMPDIR", str(tmp_path))  # the notebook's working folder goes there
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    assert nb.metadata.kernelspec.name == "python3"
+    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), "commit the notebook without outputs"
+    client = NotebookClient(nb, timeout=150, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
+    t0 = time.perf_counter()
+    client.execute()  # raises CellExecutionError naming the cell if any cell fails
+    elapsed = time.perf_counter() - t0
+    assert elapsed < BUDGET_S, f"the walkthrough took {elapsed:.0f} s"
+    for cell in nb.cells:
+        assert not any(o.get("output_type") == "error" for o in cell.get("outputs", []))
+    text = _text(nb)
+    assert str(tmp_path) in text and list(tmp_path.glob("posesplat-walkthrough-*/walkthrough.rrd"))
+    assert "steps in" in text and "Rerun logging took" in text
+    assert "before:" in text and "after:" in text
+    figures = sum("image/png" in o.get("data", {}) for c in nb.cells for o in c.get("outputs", []))
+    assert figures >= 3  # loss curves, per-image errors, renders beside photos
