@@ -14,7 +14,7 @@ splats:
   knn: 3                  # initial scale from the mean distance to this many nearest points
   strategy: 3dgs          # densification: 3dgs | mcmc | none
   densify_from: 200       # first step that densifies
-  densify_until: 1500     # last step that densifies (>= densify_from)
+  densify_until: 2000     # last step that densifies (>= densify_from)
   densify_every: 100      # densify every N steps
   grad_threshold_ndc: 0.0002  # densify where the mean 2D-mean gradient exceeds this (3DGS NDC units)
   prune_opacity: 0.005    # prune Gaussians fainter than this
@@ -37,18 +37,18 @@ cameras:
   fixed_cameras: []       # COLMAP camera ids whose intrinsics are held fixed
   warmup: 300             # splat-only steps before the cameras move
   lr_pose: 0.05           # Adam steps; with `condition`, in pixels a step moves the points
-  lr_focal: 0.05
-  lr_pp: 0.05
-  intrinsics_momentum: 0.9  # Adam beta1 of the focal and principal-point steps (shared, weakly observable)
+  lr_focal: 0.1
+  lr_pp: 0.3
+  intrinsics_momentum: 0.98  # Adam beta1 of the focal and principal-point steps (shared, weakly observable)
   condition: true         # scale steps so a unit step moves points ~1 px for every parameter
   lr_decay: 0.1           # final lr / initial lr of the exponential schedule, all groups, in (0, 1]
 
 optim:
-  steps: 2000             # optimisation steps (> 0)
+  steps: 3000             # optimisation steps (> 0)
   batch: 1                # images per step
   l1_weight: 0.8          # photometric loss = l1_weight * L1 + ssim_weight * (1 - SSIM)
   ssim_weight: 0.2        # in [0, 1]
-  coarse_to_fine: [4, 2, 1]   # pyramid factors relative to data.downscale, non-increasing;
+  coarse_to_fine: [2, 1]      # pyramid factors relative to data.downscale, non-increasing;
                               # [1] = no pyramid
   coarse_to_fine_switch: []   # [] = equal parts of the steps, one per factor; else the steps at
                               # which each next factor starts, e.g. [300, 900] for [4, 2, 1]

@@ -111,7 +111,7 @@ class SplatsConfig:
     knn: int = 3
     strategy: Literal["3dgs", "mcmc", "none"] = "3dgs"
     densify_from: int = 200
-    densify_until: int = 1500
+    densify_until: int = 2000
     densify_every: int = 100
     grad_threshold_ndc: float = 0.0002  # 3DGS units: |d loss / d mean2d| per NDC unit
     prune_opacity: float = 0.005
@@ -156,9 +156,9 @@ class CamerasConfig:
     fixed_cameras: list[int] = field(default_factory=list)  # COLMAP camera ids held fixed
     warmup: int = 300  # splat-only steps before the cameras move
     lr_pose: float = 0.05  # Adam step; with condition=true, in pixels of point motion
-    lr_focal: float = 0.05
-    lr_pp: float = 0.05
-    intrinsics_momentum: float = 0.9  # Adam beta1 of the focal and principal-point steps
+    lr_focal: float = 0.1
+    lr_pp: float = 0.3
+    intrinsics_momentum: float = 0.98  # Adam beta1 of the focal and principal-point steps
     condition: bool = True  # scale steps so a unit step moves points ~1 px for every parameter
     lr_decay: float = 0.1  # final lr / initial lr (exponential schedule), all groups
 
@@ -185,12 +185,12 @@ class CamerasConfig:
 
 @dataclass
 class OptimConfig:
-    steps: int = 2000
+    steps: int = 3000
     batch: int = 1
     l1_weight: float = 0.8
     ssim_weight: float = 0.2
     # pyramid factors relative to data.downscale (non-increasing); see the module docstring
-    coarse_to_fine: list[int] = field(default_factory=lambda: [4, 2, 1])
+    coarse_to_fine: list[int] = field(default_factory=lambda: [2, 1])
     # [] = equal parts of the steps; else the steps at which each next level starts
     coarse_to_fine_switch: list[int] = field(default_factory=list)
     exposure: bool = False  # per-image affine colour compensation

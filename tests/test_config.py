@@ -62,13 +62,13 @@ def test_defaults():
     assert cfg.cameras.poses and cfg.cameras.focal and cfg.cameras.principal_point
     assert not cfg.cameras.tie_fx_fy and cfg.cameras.fixed_images == [] and cfg.cameras.fixed_cameras == []
     assert cfg.cameras.warmup == 300 and cfg.cameras.lr_decay == 0.1 and cfg.cameras.condition
-    assert cfg.optim.steps == 2000 and cfg.optim.coarse_to_fine == [4, 2, 1]
+    assert cfg.optim.steps == 3000 and cfg.optim.coarse_to_fine == [2, 1]
     assert cfg.optim.l1_weight == 0.8 and cfg.optim.ssim_weight == 0.2
     assert cfg.run.log_every == 50 and cfg.rerun.enabled and cfg.rerun.image_max_px == 256
     # mutable defaults are not shared between instances
     a, b = Config(), Config()
     a.optim.coarse_to_fine.append(7)
-    assert b.optim.coarse_to_fine == [4, 2, 1]
+    assert b.optim.coarse_to_fine == [2, 1]
 
 
 def test_default_yaml_is_exactly_the_defaults_and_lists_every_key():
@@ -185,9 +185,9 @@ def test_missing_file_and_bad_yaml(tmp_path):
         ("optim:\n  coarse_to_fine: []\n", "optim.coarse_to_fine"),
         ("optim:\n  coarse_to_fine: [1, 2]\n", "optim.coarse_to_fine"),
         ("optim:\n  coarse_to_fine: [2, 0]\n", "optim.coarse_to_fine[1]"),
-        ("optim:\n  coarse_to_fine_switch: [100]\n", "optim.coarse_to_fine_switch"),
-        ("optim:\n  coarse_to_fine_switch: [900, 300]\n", "optim.coarse_to_fine_switch[1]"),
-        ("optim:\n  coarse_to_fine_switch: [300, 2000]\n", "optim.coarse_to_fine_switch[1]"),
+        ("optim:\n  coarse_to_fine: [4, 2, 1]\n  coarse_to_fine_switch: [100]\n", "optim.coarse_to_fine_switch"),
+        ("optim:\n  coarse_to_fine: [4, 2, 1]\n  coarse_to_fine_switch: [900, 300]\n", "optim.coarse_to_fine_switch[1]"),
+        ("optim:\n  coarse_to_fine: [4, 2, 1]\n  coarse_to_fine_switch: [300, 3000]\n", "optim.coarse_to_fine_switch[1]"),
         ("optim:\n  threads: -1\n", "optim.threads"),
         ("data:\n  downscale: 0.5\n", "data.downscale"),
         ("data:\n  downscale: .inf\n", "data.downscale"),
@@ -305,7 +305,7 @@ def test_dump_load_round_trip(tmp_path, path):
 def test_to_dict_is_plain():
     d = to_dict(Config())
     assert set(d) == {"data", "splats", "cameras", "optim", "run", "rerun"}
-    assert d["optim"]["coarse_to_fine"] == [4, 2, 1]
+    assert d["optim"]["coarse_to_fine"] == [2, 1]
     assert yaml.safe_load(yaml.safe_dump(d)) == d
 
 
@@ -315,14 +315,14 @@ def test_to_dict_is_plain():
 
 
 def test_pyramid_schedule():
-    o = OptimConfig(steps=300)
+    o = OptimConfig(steps=300, coarse_to_fine=[4, 2, 1])
     assert o.pyramid_levels() == [(0, 4), (100, 2), (200, 1)]
     assert [o.pyramid_factor(s) for s in (0, 99, 100, 199, 200, 299)] == [4, 4, 2, 2, 1, 1]
-    o = OptimConfig(steps=300, coarse_to_fine_switch=[50, 250])
+    o = OptimConfig(steps=300, coarse_to_fine=[4, 2, 1], coarse_to_fine_switch=[50, 250])
     assert [o.pyramid_factor(s) for s in (49, 50, 249, 250)] == [4, 2, 2, 1]
     assert OptimConfig(coarse_to_fine=[1]).pyramid_levels() == [(0, 1)]
     cfg = Config()
-    assert cfg.downscale_at(0) == 16.0 and cfg.downscale_at(cfg.optim.steps - 1) == 4.0
+    assert cfg.downscale_at(0) == 8.0 and cfg.downscale_at(cfg.optim.steps - 1) == 4.0
 
 
 # ------------------------------------------------------------------------------------------------
