@@ -232,8 +232,8 @@ class CameraParams(torch.nn.Module):
         return se3_exp(self._delta(image_index)) @ self.viewmats0[image_index]
 
     def viewmats(self) -> torch.Tensor:
-        """[N,4,4] float64 refined T_cw of all images."""
-        return se3_exp(self.pose_delta * self.pose_unit * self.pose_free) @ self.viewmats0
+        """[N,4,4] float64 refined T_cw of all images (bit for bit those :meth:`viewmat` renders with)."""
+        return torch.stack([self.viewmat(i) for i in range(self.num_images)])
 
     def camera_intrinsics(self) -> torch.Tensor:
         """[C,4] float64 refined (fx, fy, cx, cy) of all cameras at FULL resolution."""

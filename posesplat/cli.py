@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Optional, Sequence
 
+from .atomic import temp_dir
 from .errors import InputError
 
 SUBCOMMANDS = ("perturb", "eval", "experiment", "view")
@@ -95,26 +96,46 @@ def _load_checkpoint(path: Path, cfg_dict: dict) -> dict:
 
 
 def _check_out(out: Path) -> Path:
-    """Fail early on an --out that holds something already or cannot be made/written."""
+    """Fail early on an --out that holds something already or cannot be made/written (creates nothing)."""
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InputError(out, "already exists and is not empty (it holds a run, or something else); "
                               "choose another --out")
     parent = out.resolve().parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(out, f"cannot create the output folder ({e.strerror})") from None
-    if not os.access(parent, os.W_OK | os.X_OK):
+    ancestor = parent
+    while not ancestor.exists():  # the nearest folder that exists: the missing ones are made later
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(out, f"cannot create the output folder ({ancestor} is not a folder)")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
         raise InputError(out, "cannot write there (permission denied)")
     return out
 
 
-def _staging(out: Path) -> Path:
-    """A temporary folder beside --out; the finished run is renamed into place."""
+def _staging(out: Path) -> tuple[Path, list[Path]]:
+    """A temporary folder beside --out (the finished run is renamed into place) and the parent
+    folders made for it, outermost first, so that a failed run can remove them again."""
+    parent, made = out.resolve().parent, []
+    while not parent.exists():
+        made.insert(0, parent)
+        parent = parent.parent
     try:
-        return Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.resolve().parent))
+        for d in made:
+            d.mkdir()
+        return temp_dir(out.resolve().parent, f".{out.name}.", ".partial"), made
     except OSError as e:
+        _discard(None, made)
         raise InputError(out, f"cannot write there ({e.strerror})") from None
+
+
+def _discard(stage: Optional[Path], made: list[Path]) -> None:
+    """Remove a staging folder and the parent folders made for it that are still empty."""
+    if stage is not None:
+        shutil.rmtree(stage, ignore_errors=True)
+    for d in reversed(made):
+        try:
+            d.rmdir()
+        except OSError:  # not empty (a checkpoint lies there) or already gone
+            break
 
 
 def _publish(stage: Path, out: Path) -> None:
@@ -157,7 +178,25 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
     t_start = time.perf_counter()
     _check_out(out)
     scene = Scene.load(model, images, downscale=cfg.data.downscale, cache_bytes=cfg.data.cache_mb << 20)
-    stage = _staging(out)
+    refiner = None
+
+    def on_signal(*_):  # before the loop runs there is nothing to save: stop now, cleaning up
+        if refiner is None:
+            raise KeyboardInterrupt
+        refiner.request_stop()
+
+    stops = {signal.SIGINT, signal.SIGTERM}
+    signal.pthread_sigmask(signal.SIG_BLOCK, stops)  # held until the cleanup below is armed
+    try:
+        previous = {sig: signal.signal(sig, on_signal) for sig in stops}
+        try:
+            stage, made = _staging(out)
+        except BaseException:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            raise
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, stops)
     try:
         update, bar = _progress(cfg, quiet)
         logger = None
@@ -174,13 +213,7 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
                 refiner.load_state_dict(_load_checkpoint(ckpt, cfg_dict))
                 if bar is not None:
                     bar.update(refiner.step)
-            previous = {sig: signal.signal(sig, lambda *_: refiner.request_stop())
-                        for sig in (signal.SIGINT, signal.SIGTERM)}
-            try:
-                result = refiner.run(checkpoint=lambda r: _save_checkpoint(ckpt, r, cfg_dict))
-            finally:
-                for sig, handler in previous.items():
-                    signal.signal(sig, handler)
+            result = refiner.run(checkpoint=lambda r: _save_checkpoint(ckpt, r, cfg_dict))
             if bar is not None:
                 bar.close()
             if logger is not None:
@@ -217,8 +250,11 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
         _publish(stage, out)
         ckpt.unlink(missing_ok=True)
     except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
+        _discard(stage, made)
         raise
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return report
 
 
@@ -338,12 +374,12 @@ def main_perturb(argv: Sequence[str]) -> int:
 def write_model(rec, out: Path, fmt: str) -> None:
     """Write a reconstruction atomically into an empty or new folder."""
     _check_out(out)
-    stage = _staging(out)
+    stage, made = _staging(out)
     try:
         (rec.write_binary if fmt == "bin" else rec.write_text)(str(stage))
         _publish(stage, out)
     except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
+        _discard(stage, made)
         raise
 
 

@@ -120,6 +120,8 @@ class Refiner:
             fixed_images=[names[n] for n in cfg.cameras.fixed_images],
             fixed_cameras=[cam_rows[c] for c in cfg.cameras.fixed_cameras])
         V0 = scene.viewmats()
+        self.probe = xyz[:: max(1, len(xyz) // 2000)].double()  # points that tell front from behind
+        self.front0 = self._front_share(V0.double())
         c0 = _centres(V0)
         # 3DGS's spatial scale: 1.1 x the largest distance of a camera centre to their centroid
         self.scene_scale = float(torch.linalg.norm(c0 - c0.mean(0), dim=1).max()) * 1.1 or 1.0
@@ -251,12 +253,7 @@ class Refiner:
         loss.backward()
         info = {"step": step, "image": index, "loss": float(loss.detach()), "factor": factor, "sh_degree": degree}
         if not (math.isfinite(info["loss"]) and self._finite_grads()):
-            # a bad step is rejected, not taken; many in a row stop the run with a diagnosis
-            self.skipped.append({"step": step, "image": self.scene.images[index].name})
-            recent = [s for s in self.skipped if s["step"] > step - 20]
-            if len(recent) >= 10:
-                raise NumericalError(f"non-finite loss or gradient at step {step} on image "
-                                     f"{self.scene.images[index].name} (10 of the last 20 steps)")
+            self._reject(step, index, "non-finite loss or gradient")
             self._zero_grad()
             info["skipped"] = True
             return info
@@ -265,7 +262,14 @@ class Refiner:
             self.densifier.update(out, grad_scale=0.5 * max(w, h))  # NDC units, as 3DGS
         self.opt.step()
         if self.cam_opt is not None and step >= cfg.cameras.warmup:
-            self.cam_opt.step()
+            before = self.cams.pose_delta.detach().clone()
+            self.cam_opt.step()  # momentum moves every image, not only this one: check them all
+            behind = self._behind_the_scene()
+            if behind.any():
+                with torch.no_grad():
+                    self.cams.pose_delta[behind] = before[behind]
+                self._reject(step, int(behind.nonzero()[0]), "camera driven behind the scene")
+                info["skipped"] = True
         if self.exposure is not None:
             self.exp_opt.step()
         self._densify(step)
@@ -273,6 +277,24 @@ class Refiner:
             info["psnr"] = psnr(img.detach().clamp(0, 1), target)
         info["gaussians"] = len(self.splats)
         return info
+
+    def _reject(self, step: int, index: int, why: str) -> None:
+        """Record a rejected step; many in a short while stop the run with a diagnosis."""
+        name = self.scene.images[index].name
+        self.skipped.append({"step": step, "image": name, "why": why})
+        recent = [s for s in self.skipped if s["step"] > step - 20]
+        if len(recent) >= 10:
+            raise NumericalError(f"{why} at step {step} on image {name} (10 of the last 20 steps rejected)")
+
+    @torch.no_grad()
+    def _behind_the_scene(self) -> torch.Tensor:
+        """[N] bool: images whose camera now sees less than half the share of the sparse points in
+        front of it that its input camera saw (a pose step threw it through or behind the scene)."""
+        return self._front_share(self.cams.viewmats()) < 0.5 * self.front0
+
+    def _front_share(self, V: torch.Tensor) -> torch.Tensor:
+        z = torch.einsum("pk,nk->np", self.probe, V[:, 2, :3]) + V[:, 2, 3:]  # [N, P] depths
+        return (z > 0).double().mean(1)
 
     def _densify(self, step: int) -> None:
         s = self.cfg.splats

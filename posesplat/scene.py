@@ -45,6 +45,7 @@ import numpy as np
 import pycolmap
 import torch
 
+from .atomic import temp_dir
 from .errors import InputError
 
 __all__ = [
@@ -894,6 +895,44 @@ def _read_image_file(path: Path) -> np.ndarray:
     return img
 
 
+def _image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file, as OpenCV would decode it (EXIF orientation ignored).
+
+    Pillow reads only the header (and, for a PNG, checks that every chunk is complete and intact:
+    libpng would print its own complaint on stderr, beside our one-line error). A file Pillow does
+    not know (or no Pillow) is decoded with OpenCV. Raises InputError naming the file when it is
+    not a readable image.
+    """
+    try:
+        import warnings
+
+        from PIL import Image
+    except ImportError:
+        Image = None
+    try:
+        with open(path, "rb") as f:
+            is_png = f.read(8) == b"\x89PNG\r\n\x1a\n"
+    except OSError as e:
+        raise InputError(path, f"cannot be read ({e.strerror or e})") from None
+    if Image is not None:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # e.g. DecompressionBombWarning for huge photos
+                with Image.open(path) as im:
+                    w, h = im.size
+                    if is_png:
+                        im.verify()
+            if w > 0 and h > 0:
+                return int(w), int(h)
+        except Exception as e:  # not an image Pillow knows (or too big for it): OpenCV decides
+            if is_png:
+                detail = ("no complete header" if type(e).__name__ == "UnidentifiedImageError"
+                          else " ".join(str(e).split()) or type(e).__name__)
+                raise InputError(path, f"is a truncated or corrupt PNG file ({detail})") from None
+    img = _read_image_file(path)
+    return int(img.shape[1]), int(img.shape[0])
+
+
 class Scene:
     """A COLMAP reconstruction, its images and the cameras, at a chosen downscale.
 
@@ -953,10 +992,28 @@ class Scene:
     @classmethod
     def load(cls, model_path: str | os.PathLike, images_dir: str | os.PathLike, downscale: float = 1.0,
              cache_bytes: int = 2 << 30, check_images: bool = True) -> "Scene":
-        """Load and validate a COLMAP model folder and its images folder."""
+        """Load and validate a COLMAP model folder and its images folder.
+
+        With ``check_images`` every image file must exist, be readable as an image and have its
+        camera's size: a bad photo is reported now, naming it, rather than at the step that first
+        loads it (sizes come from the file headers, so this reads little of each file).
+        """
         rec, fmt = load_model(model_path)
-        return cls(rec, images_dir, downscale=downscale, model_format=fmt, model_path=model_path,
-                   cache_bytes=cache_bytes, check_images=check_images)
+        scene = cls(rec, images_dir, downscale=downscale, model_format=fmt, model_path=model_path,
+                    cache_bytes=cache_bytes, check_images=check_images)
+        if check_images:
+            scene._check_image_files()
+        return scene
+
+    def _check_image_files(self) -> None:
+        """Raise InputError naming the first image that cannot be read or whose size is not its
+        camera's (the same messages as :meth:`load_full`)."""
+        for info in self.images:
+            cam = self.cameras[info.camera_id]
+            w, h = _image_size(info.path)
+            if (w, h) != (cam.width, cam.height):
+                raise InputError(info.path, f"is {w}x{h} pixels but its camera {cam.camera_id} in the model is "
+                                 f"{cam.width}x{cam.height}")
 
     def _file(self, name: str) -> Path:
         base = self.model_path if self.model_path is not None else Path("<model>")
@@ -1182,7 +1239,7 @@ def write_refined_model(
 
     parent = out_abs.parent
     parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_abs.name}.tmp-", dir=parent))
+    tmp = temp_dir(parent, f".{out_abs.name}.tmp-")
     try:
         if fmt == "bin":
             rec.write(str(tmp))
