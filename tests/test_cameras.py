@@ -7,19 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import FOX, SACRE, needs
 import scipy.linalg
 import torch
 
 from posesplat.cameras import CameraParams, conditioning_hints, rotation_angle_deg, se3_exp, so3_hat
 from posesplat.scene import Scene, all_observations
 
-DATA = Path(__file__).parents[2] / "shared" / "data"
-FOX = DATA / "fox"
-SACRE = DATA / "sacre_coeur"
-needs_data = pytest.mark.skipif(
-    not (FOX / "sparse" / "0").is_dir() or not (SACRE / "sparse" / "0").is_dir(),
-    reason=f"test data not found at {DATA} (expected ../shared/data relative to the repository root)",
-)
+needs_data = needs(FOX / "sparse" / "0", SACRE / "sparse" / "0")
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
+from shared_data import FOX, SACRE, needs
 import torch
 
 from posesplat.metrics import (
@@ -24,13 +25,7 @@ from posesplat.metrics import (
 )
 from posesplat.scene import image_pose, load_model, pinhole_intrinsics
 
-DATA = Path(__file__).parents[2] / "shared" / "data"
-FOX = DATA / "fox"
-SACRE = DATA / "sacre_coeur"
-needs_data = pytest.mark.skipif(
-    not (FOX / "sparse" / "0").is_dir() or not (FOX / "reference_ngp").is_dir(),
-    reason=f"test data not found at {DATA} (expected ../shared/data relative to the repository root)",
-)
+needs_data = needs(FOX / "sparse" / "0", FOX / "reference_ngp")
 
 
 @pytest.fixture(scope="module")

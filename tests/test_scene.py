@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
+from shared_data import FOX, SACRE, needs
 import torch
 
 from posesplat.errors import InputError
@@ -28,13 +29,7 @@ from posesplat.scene import (
     write_refined_model,
 )
 
-DATA = Path(__file__).parents[2] / "shared" / "data"
-FOX = DATA / "fox"
-SACRE = DATA / "sacre_coeur"
-pytestmark = pytest.mark.skipif(
-    not (FOX / "sparse" / "0").is_dir() or not (SACRE / "sparse" / "0").is_dir(),
-    reason=f"test data not found at {DATA} (expected ../shared/data relative to the repository root)",
-)
+pytestmark = needs(FOX / "sparse" / "0", SACRE / "sparse" / "0")
 
 
 @pytest.fixture(scope="module")
