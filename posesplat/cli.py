@@ -268,7 +268,9 @@ def _print_comparison(report: dict) -> None:
     ph = report["photometric"]
     lines = [f"PSNR {ph['before']['psnr']:.2f} dB (input cameras) -> {ph['after']['psnr']:.2f} dB (refined)"]
     rp = report["reprojection_px"]
-    lines.append(f"track reprojection error {rp['before']['mean']:.3f} px -> {rp['after']['mean']:.3f} px")
+    lines.append(f"track reprojection error {rp['before']['mean']:.3f} px -> {rp['after']['mean']:.3f} px "
+                 f"(points re-fitted to the cameras: {rp['before_retriangulated']['mean']:.3f} px -> "
+                 f"{rp['after_retriangulated']['mean']:.3f} px)")
     if ref:
         b, a = ref["before"], ref["after"]
         lines.append("| error vs truth (median) | before | after |")

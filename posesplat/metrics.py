@@ -279,6 +279,39 @@ def _camera_copy(cam: pycolmap.Camera) -> pycolmap.Camera:
     return new
 
 
+def retriangulated_reprojection_errors(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | None = None,
+                                       intrinsics: Mapping[int, object] | None = None) -> dict:
+    """:func:`reprojection_errors` after the 3D points are re-fitted to the given cameras.
+
+    The cameras (overridden as in :func:`reprojection_errors`) are held fixed and only the points
+    move (pycolmap's bundle adjuster), so the figure says how consistent the cameras are with the
+    model's feature tracks whatever points they came with: the SfM's own cameras score their
+    bundle-adjusted error, cameras off by a pose or focal error score more. ``rec`` is not modified.
+    """
+    from .scene import set_image_pose
+
+    work = pycolmap.Reconstruction(rec)
+    for iid, T in (viewmats or {}).items():
+        set_image_pose(work, int(iid), T)
+    for cid, K in (intrinsics or {}).items():
+        K = K.detach().cpu().double().numpy() if isinstance(K, torch.Tensor) else np.asarray(K, dtype=np.float64)
+        set_pinhole_intrinsics(work.camera(int(cid)), *K.reshape(4))
+    config = pycolmap.BundleAdjustmentConfig()
+    for iid in work.reg_image_ids():
+        config.add_image(iid)
+    for cid in work.cameras:
+        config.set_constant_cam_intrinsics(cid)
+    for fid in work.frames:
+        config.set_constant_rig_from_world_pose(fid)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
+    options.refine_rig_from_world = False
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = 1  # one thread: the same figure on every machine
+    pycolmap.create_default_bundle_adjuster(options, config, work).solve()
+    return reprojection_errors(work)
+
+
 def mean_reprojection_error(rec: pycolmap.Reconstruction, viewmats=None, intrinsics=None) -> float:
     """Mean of :func:`reprojection_errors` (pixels)."""
     return reprojection_errors(rec, viewmats, intrinsics)["mean"]

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
 from .config import Config
 from .gaussians import Densifier, MCMCDensifier, Splats, active_sh_degree
-from .metrics import psnr, reprojection_errors, scene_scale, umeyama
+from .metrics import psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale, umeyama
 from .render import render, set_num_threads
 from .scene import Scene, points3d
 
@@ -446,7 +446,12 @@ class Refiner:
                 "after": {"loss": final["loss"], "psnr": final["psnr"], "what": "refined cameras, final splats"},
                 "input_cameras_final_splats": {"loss": input_cams["loss"], "psnr": input_cams["psnr"]},
             },
-            "reprojection_px": {"before": reproj_before, "after": reproj_after},
+            # "retriangulated": the points re-fitted to the cameras first, so the figure judges the
+            # cameras alone (consistency with the feature tracks), not the SfM points they came with
+            "reprojection_px": {"before": reproj_before, "after": reproj_after,
+                                "before_retriangulated": retriangulated_reprojection_errors(scene.reconstruction),
+                                "after_retriangulated": retriangulated_reprojection_errors(
+                                    scene.reconstruction, viewmats=viewmats, intrinsics=intrinsics)},
             "gauge": {"scale": s, "rotation_deg": float(rotation_angle_deg(R[None])[0]),
                       "translation": float(torch.linalg.norm(t))},
             "iterations": self.cfg.optim.steps,

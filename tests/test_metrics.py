@@ -192,3 +192,23 @@ def test_reprojection_error(fox):
     vm = {i: torch.from_numpy(image_pose(p, i)) for i in p.reg_image_ids()}
     same = reprojection_errors(fox, vm, {1: pinhole_intrinsics(p.camera(1))})
     assert same["mean"] == pytest.approx(rp["mean"], rel=1e-9)
+
+
+@needs_data
+def test_retriangulated_reprojection_error_judges_the_cameras(fox):
+    """With the points re-fitted to the cameras, the SfM's own (bundle-adjusted) cameras score their
+    error; perturbed cameras score more, whatever points they came with; the model is not touched."""
+    from posesplat.metrics import retriangulated_reprojection_errors
+
+    plain = reprojection_errors(fox)
+    before = [fox.points3D[i].xyz.copy() for i in sorted(fox.points3D)[:50]]
+    own = retriangulated_reprojection_errors(fox)
+    assert own["mean"] <= plain["mean"] + 1e-6 and own["mean"] > 0.9 * plain["mean"]  # already optimal points
+    assert all(np.array_equal(fox.points3D[i].xyz, b) for i, b in zip(sorted(fox.points3D)[:50], before))
+    p = perturb(fox, 0.5, 0.005, 0.02, 5.0, seed=4)
+    moved = retriangulated_reprojection_errors(p)
+    assert 3 * own["mean"] < moved["mean"] < reprojection_errors(p)["mean"]
+    # the same cameras given as overrides score the same
+    vm = {i: image_pose(p, i) for i in p.reg_image_ids()}
+    same = retriangulated_reprojection_errors(fox, vm, {1: pinhole_intrinsics(p.camera(1))})
+    assert same["mean"] == pytest.approx(moved["mean"], rel=1e-6)
