@@ -279,6 +279,46 @@ def _camera_copy(cam: pycolmap.Camera) -> pycolmap.Camera:
     return new
 
 
+def with_cameras(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | None = None,
+                 intrinsics: Mapping[int, object] | None = None) -> pycolmap.Reconstruction:
+    """A copy of ``rec`` with some poses (image id -> T_cw) and pinhole intrinsics (camera id ->
+    full-resolution (fx, fy, cx, cy), distortion kept) replaced."""
+    from .scene import set_image_pose
+
+    work = pycolmap.Reconstruction(rec)
+    for iid, T in (viewmats or {}).items():
+        set_image_pose(work, int(iid), T)
+    for cid, K in (intrinsics or {}).items():
+        K = K.detach().cpu().double().numpy() if isinstance(K, torch.Tensor) else np.asarray(K, dtype=np.float64)
+        set_pinhole_intrinsics(work.camera(int(cid)), *K.reshape(4))
+    return work
+
+
+def bundle_adjust(rec: pycolmap.Reconstruction, *, poses: bool, focal: bool = False, principal_point: bool = False,
+                  distortion: bool = False) -> pycolmap.Reconstruction:
+    """pycolmap's bundle adjustment of a copy of ``rec`` on its feature tracks: the 3D points always
+    move, the poses and intrinsics as asked (the rest held). One solver thread: the same result on
+    every machine."""
+    work = pycolmap.Reconstruction(rec)
+    config = pycolmap.BundleAdjustmentConfig()
+    for iid in work.reg_image_ids():
+        config.add_image(iid)
+    if not (focal or principal_point or distortion):
+        for cid in work.cameras:
+            config.set_constant_cam_intrinsics(cid)
+    if not poses:
+        for fid in work.frames:
+            config.set_constant_rig_from_world_pose(fid)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length, options.refine_principal_point = focal, principal_point
+    options.refine_extra_params, options.refine_rig_from_world = distortion, poses
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = 1
+    options.ceres.solver_options.max_num_iterations = 200
+    pycolmap.create_default_bundle_adjuster(options, config, work).solve()
+    return work
+
+
 def retriangulated_reprojection_errors(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | None = None,
                                        intrinsics: Mapping[int, object] | None = None) -> dict:
     """:func:`reprojection_errors` after the 3D points are re-fitted to the given cameras.
@@ -288,28 +328,7 @@ def retriangulated_reprojection_errors(rec: pycolmap.Reconstruction, viewmats: M
     model's feature tracks whatever points they came with: the SfM's own cameras score their
     bundle-adjusted error, cameras off by a pose or focal error score more. ``rec`` is not modified.
     """
-    from .scene import set_image_pose
-
-    work = pycolmap.Reconstruction(rec)
-    for iid, T in (viewmats or {}).items():
-        set_image_pose(work, int(iid), T)
-    for cid, K in (intrinsics or {}).items():
-        K = K.detach().cpu().double().numpy() if isinstance(K, torch.Tensor) else np.asarray(K, dtype=np.float64)
-        set_pinhole_intrinsics(work.camera(int(cid)), *K.reshape(4))
-    config = pycolmap.BundleAdjustmentConfig()
-    for iid in work.reg_image_ids():
-        config.add_image(iid)
-    for cid in work.cameras:
-        config.set_constant_cam_intrinsics(cid)
-    for fid in work.frames:
-        config.set_constant_rig_from_world_pose(fid)
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
-    options.refine_rig_from_world = False
-    options.print_summary = False
-    options.ceres.solver_options.num_threads = 1  # one thread: the same figure on every machine
-    pycolmap.create_default_bundle_adjuster(options, config, work).solve()
-    return reprojection_errors(work)
+    return reprojection_errors(bundle_adjust(with_cameras(rec, viewmats, intrinsics), poses=False))
 
 
 def mean_reprojection_error(rec: pycolmap.Reconstruction, viewmats=None, intrinsics=None) -> float:

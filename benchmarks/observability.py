@@ -1,0 +1,75 @@
+#!/usr/bin/env python3
+"""What a COLMAP reference can certify about intrinsics and poses; prints JSON.
+
+Camera-recovery experiments score refined cameras against an SfM model. This asks the SfM's own
+feature tracks how well they pin the intrinsics down, with pycolmap's bundle adjuster:
+
+* ``held``: the reference's focal length (or principal point) is moved by an offset and held there
+  while the poses and points are re-adjusted: the mean reprojection error says what the offset
+  costs on the tracks, the pose change how far the poses follow it;
+* ``free``: one bundle adjustment of the reference with focal, principal point and distortion all
+  free: where the tracks themselves put the intrinsics the reference holds (COLMAP keeps the
+  principal point at the image centre by default);
+* for each ``--refined`` model: its errors against the reference (as ``refine-cameras eval``) and
+  against the reference re-adjusted to the refined intrinsics (its intrinsics held, poses and points
+  re-adjusted), which separates the pose error from the error the intrinsics' offset drags along.
+
+usage: python benchmarks/observability.py [--model ../shared/data/fox/sparse/0] [--refined OUT/sparse/0 ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import pycolmap
+
+from posesplat.metrics import bundle_adjust, pose_errors, reprojection_errors, with_cameras
+from posesplat.scene import load_model, pinhole_intrinsics
+
+ROOT = Path(__file__).resolve().parents[1]
+FOX = ROOT.parent / "shared" / "data" / "fox" / "sparse" / "0"
+
+
+def medians(errors: dict) -> dict:
+    return {k: round(errors[k]["median"], 5) for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px")}
+
+
+def held(ref: pycolmap.Reconstruction, focal: float = 0.0, pp: float = 0.0) -> dict:
+    """Every camera's focal scaled by (1 + focal) and cx moved by pp pixels, held; poses and points re-adjusted."""
+    K = {cid: pinhole_intrinsics(ref.camera(cid)) for cid in ref.cameras}
+    K = {cid: (fx * (1 + focal), fy * (1 + focal), cx + pp, cy) for cid, (fx, fy, cx, cy) in K.items()}
+    adjusted = bundle_adjust(with_cameras(ref, intrinsics=K), poses=True)
+    return {"focal_offset_pct": 100 * focal, "pp_offset_px": pp,
+            "reprojection_px": round(reprojection_errors(adjusted)["mean"], 5),
+            "poses_move": {k: v for k, v in medians(pose_errors(adjusted, ref)).items() if k in ("rotation_deg", "translation_rel")}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", type=Path, default=FOX, help="the reference COLMAP model")
+    ap.add_argument("--refined", type=Path, nargs="*", default=[], help="refined models to score")
+    a = ap.parse_args()
+    ref, _ = load_model(a.model)
+    out = {"model": str(a.model), "reference_reprojection_px": round(reprojection_errors(ref)["mean"], 5),
+           "reference_intrinsics": {cid: pinhole_intrinsics(ref.camera(cid)) for cid in ref.cameras}}
+    out["held"] = [held(ref, focal=f) for f in (0.003, 0.01, 0.03)] + [held(ref, pp=p) for p in (2.0, 5.0, 10.0)]
+    free = bundle_adjust(ref, poses=True, focal=True, principal_point=True, distortion=True)
+    out["free"] = {"reprojection_px": round(reprojection_errors(free)["mean"], 5),
+                   "intrinsics": {cid: pinhole_intrinsics(free.camera(cid)) for cid in free.cameras},
+                   "against_reference": medians(pose_errors(free, ref))}
+    scored = []
+    for path in a.refined:
+        pred, _ = load_model(path)
+        K = {cid: pinhole_intrinsics(pred.camera(cid)) for cid in pred.cameras}
+        given_k = bundle_adjust(with_cameras(ref, intrinsics=K), poses=True)
+        scored.append({"model": str(path), "against_reference": medians(pose_errors(pred, ref)),
+                       "against_reference_readjusted_to_its_intrinsics": medians(pose_errors(pred, given_k)),
+                       "readjusted_reference_reprojection_px": round(reprojection_errors(given_k)["mean"], 5)})
+    out["refined"] = scored
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
