@@ -22,6 +22,7 @@ splats:
   opacity_reset_every: 0  # reset opacities every N steps; 0 = never
   learn_background: true  # a learned constant colour behind the splats (sky, walls beyond the points)
   lr_means: 1.6e-4        # learning rates (>= 0)
+  hold_means_until: 0     # splat centres held (lr 0) before this step: the cameras move against the SfM geometry
   lr_scales: 5.0e-3
   lr_quats: 1.0e-3
   lr_opacity: 5.0e-2

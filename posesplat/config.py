@@ -119,6 +119,7 @@ class SplatsConfig:
     opacity_reset_every: int = 0  # 0 = never
     learn_background: bool = True  # a learned constant colour behind the splats
     lr_means: float = 1.6e-4
+    hold_means_until: int = 0  # splat centres stay where they are (the SfM points) before this step
     lr_scales: float = 5e-3
     lr_quats: float = 1e-3
     lr_opacity: float = 5e-2
@@ -142,6 +143,7 @@ class SplatsConfig:
         c.between("prune_opacity", 0.0, 1.0, hi_open=True)
         c.greater("max_gaussians", 0)
         c.at_least("opacity_reset_every", 0)
+        c.at_least("hold_means_until", 0)
         for name in ("lr_means", "lr_scales", "lr_quats", "lr_opacity", "lr_sh0", "lr_shN"):
             c.at_least(name, 0.0)
 

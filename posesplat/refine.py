@@ -219,7 +219,7 @@ class Refiner:
         frac = step / max(1, steps - 1)
         for g, lr in zip(self.opt.param_groups, self.base_lrs):
             if g.get("name") == "means":  # 3DGS: positions decay 100x over the run
-                g["lr"] = lr * (0.01 ** frac)
+                g["lr"] = 0.0 if step < self.cfg.splats.hold_means_until else lr * (0.01 ** frac)
         if self.cam_opt is not None:
             w = self.cfg.cameras.warmup
             f = (step - w) / max(1, steps - 1 - w)
