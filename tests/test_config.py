@@ -344,11 +344,13 @@ def test_fox_experiment_loads_and_resolves_paths():
     n = exp.noise[0]
     assert (n.rot_deg, n.trans, n.focal, n.pp) == (1.0, 0.01, 0.03, 10.0)
     assert exp.seeds == [0, 1, 2]
-    assert [v.name for v in exp.variants] == ["default", "poses-only"]
+    assert [v.name for v in exp.variants] == ["default", "poses-only", "held-centres"]
     assert exp.variant_config("default") == load_config(CONFIGS / "default.yaml")
     po = exp.variant_config("poses-only")
     ref = load_config(CONFIGS / "poses-only.yaml")
     assert po.cameras == ref.cameras
+    held = exp.variant_config("held-centres")
+    assert (held.splats.lr_means, held.cameras.warmup) == (0.0, 50)
     # the same file loads identically from another working directory
     cwd = os.getcwd()
     try:

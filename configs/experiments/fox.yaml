@@ -20,3 +20,5 @@ variants:
     set: []
   - name: poses-only
     set: [cameras.focal=false, cameras.principal_point=false]
+  - name: held-centres   # splat centres held at the SfM points, cameras start early (README: Accuracy)
+    set: [splats.lr_means=0, cameras.warmup=50]
