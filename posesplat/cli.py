@@ -180,7 +180,8 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
     scene = Scene.load(model, images, downscale=cfg.data.downscale, cache_bytes=cfg.data.cache_mb << 20)
     refiner = None
 
-    def on_signal(*_):  # before the loop runs there is nothing to save: stop now, cleaning up
+    def on_signal(signum, _frame):  # before the loop runs there is nothing to save: stop now, cleaning up
+        _received.append(signum)
         if refiner is None:
             raise KeyboardInterrupt
         refiner.request_stop()
@@ -325,7 +326,7 @@ def main_refine(argv: Sequence[str]) -> int:
         except Interrupted as e:
             print(f"refine-cameras: {e}; checkpoint {checkpoint_path(out)} written, no output; "
                   "run the same command with --resume to continue", file=sys.stderr)
-            return 130
+            return _signal_status()
         if not a.quiet:
             _print_comparison(report)
             print(f"wrote {out}/ (sparse/0, splats.ply, report.json, config.yaml) in "
@@ -333,12 +334,20 @@ def main_refine(argv: Sequence[str]) -> int:
         return 0
     except KeyboardInterrupt:
         print("refine-cameras: interrupted; no output was written", file=sys.stderr)
-        return 130
+        return _signal_status()
     except Exception as e:  # worded errors exit 2; anything else is a bug: show it
         if debug or not _is_user_error(e):
             raise
         print(f"refine-cameras: error: {e}", file=sys.stderr)
         return 2
+
+
+_received: list[int] = []  # the stop signals run_refine's handler saw, in order
+
+
+def _signal_status() -> int:
+    """The shell's status for a run stopped by a signal: 128 + its number (SIGINT 130, SIGTERM 143)."""
+    return 128 + (_received[-1] if _received else signal.SIGINT)
 
 
 def _is_user_error(e: BaseException) -> bool:

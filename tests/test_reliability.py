@@ -200,8 +200,8 @@ def _interrupt(demo: Path, out: Path, sig: int, after_checkpoints: int) -> subpr
     return subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr)
 
 
-def _check_interrupted(r: subprocess.CompletedProcess, out: Path) -> dict:
-    assert r.returncode != 0 and r.returncode == 130, (r.returncode, r.stderr)
+def _check_interrupted(r: subprocess.CompletedProcess, out: Path, sig: int) -> dict:
+    assert r.returncode == 128 + sig, (r.returncode, r.stderr)  # the shell's convention: 130 SIGINT, 143 SIGTERM
     assert "Traceback" not in r.stderr, r.stderr
     assert not out.exists(), "an interrupted run left an --out"
     assert [p.name for p in out.parent.iterdir() if p.name.endswith(".partial")] == [], "staging folder left"
@@ -221,7 +221,7 @@ def test_interrupt_then_resume_equals_uninterrupted(sig, runs, demo, demo_hashes
     out = tmp_path / "out"
     # SIGTERM right after the first checkpoint, SIGINT later (after the second)
     r = _interrupt(demo, out, sig, after_checkpoints=1 if sig == signal.SIGTERM else 2)
-    ck = _check_interrupted(r, out)
+    ck = _check_interrupted(r, out, sig)
     stopped_at = ck["refiner"]["step"]
     if sig == signal.SIGINT:
         # resuming with another configuration is refused (one line, exit 2), and changes nothing
@@ -242,7 +242,7 @@ def test_interrupt_then_resume_equals_uninterrupted(sig, runs, demo, demo_hashes
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_signal_while_starting_leaves_nothing(sig, demo, demo_hashes, tmp_path):
     """A signal after the staging folder was made but before the training loop (while the splats and
-    cameras are set up): the run stops cleanly (exit 130, a message), removing the staging folder."""
+    cameras are set up): the run stops cleanly (exit 128 + the signal, a message), removing the staging folder."""
     out = tmp_path / "out"
     p = subprocess.Popen(command(demo, out, *LONG), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -260,7 +260,7 @@ def test_signal_while_starting_leaves_nothing(sig, demo, demo_hashes, tmp_path):
             p.kill()
             p.wait()
     assert os.listdir(tmp_path) == [] or os.listdir(tmp_path) == [checkpoint_of(out).name], os.listdir(tmp_path)
-    assert p.returncode == 130, (p.returncode, stderr[-2000:])
+    assert p.returncode == 128 + sig, (p.returncode, stderr[-2000:])
     assert "Traceback" not in stderr and "stack trace" not in stderr, stderr[-2000:]
     assert tree_hashes(demo) == demo_hashes
 
