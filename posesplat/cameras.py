@@ -42,6 +42,12 @@ def so3_hat(v: torch.Tensor) -> torch.Tensor:
     return torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=-1).reshape(*v.shape[:-1], 3, 3)
 
 
+def _mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` for small matrices [..., n, k] x [..., k, m] as a product-sum: unlike BLAS, the
+    same bits whatever the batch shape, so one image's pose equals its row of all the poses."""
+    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
+
+
 def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     """Exact SE(3) exponential of xi = (rho, theta) [..., 6] -> [..., 4, 4] (float64).
 
@@ -62,11 +68,11 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     B = torch.where(small, 0.5 - t2 / 24 + t4 / 720 - t6 / 40320, 2 * half * half / th2_safe)
     C = torch.where(small, 1.0 / 6 - t2 / 120 + t4 / 5040 - t6 / 362880, (th - s) / (th2_safe * th))
     K = so3_hat(theta)
-    K2 = K @ K
+    K2 = _mm(K, K)
     eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand_as(K)
     R = eye + A[..., None, None] * K + B[..., None, None] * K2
     V = eye + B[..., None, None] * K + C[..., None, None] * K2
-    t = (V @ rho[..., None])[..., 0]
+    t = _mm(V, rho[..., None])[..., 0]
     top = torch.cat([R, t[..., None]], dim=-1)
     bottom = torch.zeros(*xi.shape[:-1], 1, 4, dtype=xi.dtype, device=xi.device)
     bottom[..., 0, 3] = 1.0
@@ -229,11 +235,11 @@ class CameraParams(torch.nn.Module):
 
     def viewmat(self, image_index: int) -> torch.Tensor:
         """[4,4] float64 refined T_cw of image ``image_index``."""
-        return se3_exp(self._delta(image_index)) @ self.viewmats0[image_index]
+        return _mm(se3_exp(self._delta(image_index)), self.viewmats0[image_index])
 
     def viewmats(self) -> torch.Tensor:
         """[N,4,4] float64 refined T_cw of all images (bit for bit those :meth:`viewmat` renders with)."""
-        return torch.stack([self.viewmat(i) for i in range(self.num_images)])
+        return _mm(se3_exp(self.pose_delta * self.pose_unit * self.pose_free), self.viewmats0)
 
     def camera_intrinsics(self) -> torch.Tensor:
         """[C,4] float64 refined (fx, fy, cx, cy) of all cameras at FULL resolution."""

@@ -100,10 +100,8 @@ def _check_out(out: Path) -> Path:
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InputError(out, "already exists and is not empty (it holds a run, or something else); "
                               "choose another --out")
-    parent = out.resolve().parent
-    ancestor = parent
-    while not ancestor.exists():  # the nearest folder that exists: the missing ones are made later
-        ancestor = ancestor.parent
+    missing = _missing_parents(out)  # made later, once there is something to write
+    ancestor = (missing[0] if missing else out.resolve()).parent
     if not ancestor.is_dir():
         raise InputError(out, f"cannot create the output folder ({ancestor} is not a folder)")
     if not os.access(ancestor, os.W_OK | os.X_OK):
@@ -111,13 +109,19 @@ def _check_out(out: Path) -> Path:
     return out
 
 
+def _missing_parents(out: Path) -> list[Path]:
+    """The folders above --out that do not exist yet, outermost first."""
+    missing, parent = [], out.resolve().parent
+    while not parent.exists():
+        missing.insert(0, parent)
+        parent = parent.parent
+    return missing
+
+
 def _staging(out: Path) -> tuple[Path, list[Path]]:
     """A temporary folder beside --out (the finished run is renamed into place) and the parent
     folders made for it, outermost first, so that a failed run can remove them again."""
-    parent, made = out.resolve().parent, []
-    while not parent.exists():
-        made.insert(0, parent)
-        parent = parent.parent
+    made = _missing_parents(out)
     try:
         for d in made:
             d.mkdir()
@@ -188,17 +192,13 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
 
     stops = {signal.SIGINT, signal.SIGTERM}
     signal.pthread_sigmask(signal.SIG_BLOCK, stops)  # held until the cleanup below is armed
+    previous = {sig: signal.signal(sig, on_signal) for sig in stops}
+    stage, made = None, []
     try:
-        previous = {sig: signal.signal(sig, on_signal) for sig in stops}
         try:
             stage, made = _staging(out)
-        except BaseException:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-            raise
-    finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, stops)
-    try:
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, stops)
         update, bar = _progress(cfg, quiet)
         logger = None
         if (rerun and cfg.rerun.enabled) or rerun_live:

@@ -246,8 +246,7 @@ def reprojection_errors(rec: pycolmap.Reconstruction, viewmats: Mapping[int, obj
     if intrinsics:
         cams = {cid: _camera_copy(rec.camera(cid)) for cid in rec.cameras}
         for cid, K in intrinsics.items():
-            K = K.detach().cpu().double().numpy() if isinstance(K, torch.Tensor) else np.asarray(K, dtype=np.float64)
-            set_pinhole_intrinsics(cams[int(cid)], *K.reshape(4))
+            set_pinhole_intrinsics(cams[int(cid)], *_pinhole4(K))
     else:
         cams = {cid: rec.camera(cid) for cid in rec.cameras}
     errs, pids, behind = [], [], 0
@@ -273,6 +272,12 @@ def reprojection_errors(rec: pycolmap.Reconstruction, viewmats: Mapping[int, obj
             "mean_per_point": float(per_point.mean()), "num_observations": int(len(e)), "num_behind": behind}
 
 
+def _pinhole4(K) -> np.ndarray:
+    """(fx, fy, cx, cy) as 4 float64 numbers, from a tensor or a sequence."""
+    K = K.detach().cpu().double().numpy() if isinstance(K, torch.Tensor) else np.asarray(K, dtype=np.float64)
+    return K.reshape(4)
+
+
 def _camera_copy(cam: pycolmap.Camera) -> pycolmap.Camera:
     new = pycolmap.Camera.create_from_model_name(cam.camera_id, cam.model_name, 1.0, cam.width, cam.height)
     new.params = np.array(cam.params, dtype=np.float64)
@@ -289,8 +294,7 @@ def with_cameras(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | 
     for iid, T in (viewmats or {}).items():
         set_image_pose(work, int(iid), T)
     for cid, K in (intrinsics or {}).items():
-        K = K.detach().cpu().double().numpy() if isinstance(K, torch.Tensor) else np.asarray(K, dtype=np.float64)
-        set_pinhole_intrinsics(work.camera(int(cid)), *K.reshape(4))
+        set_pinhole_intrinsics(work.camera(int(cid)), *_pinhole4(K))
     return work
 
 

@@ -121,7 +121,7 @@ class Refiner:
             fixed_cameras=[cam_rows[c] for c in cfg.cameras.fixed_cameras])
         V0 = scene.viewmats()
         self.probe = xyz[:: max(1, len(xyz) // 2000)].double()  # points that tell front from behind
-        self.front0 = self._front_share(V0.double())
+        self.front0 = self._front_share(V0)
         c0 = _centres(V0)
         # 3DGS's spatial scale: 1.1 x the largest distance of a camera centre to their centroid
         self.scene_scale = float(torch.linalg.norm(c0 - c0.mean(0), dim=1).max()) * 1.1 or 1.0
