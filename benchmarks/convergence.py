@@ -89,7 +89,11 @@ def main() -> None:
             row.update({k: round(v, 5) for k, v in score(refiner).items()})
             print(json.dumps(row), flush=True)
 
-    Refiner(scene, cfg, on_step=on_step).run()
+    refiner = Refiner(scene, cfg, on_step=on_step)
+    refiner.run()  # a final camera polish (cameras.polish_every) happens after the last step
+    row = {"step": "final", "time_s": round(time.perf_counter() - t0, 1)}
+    row.update({k: round(v, 5) for k, v in score(refiner).items()})
+    print(json.dumps(row), flush=True)
 
 
 if __name__ == "__main__":

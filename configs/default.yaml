@@ -43,6 +43,9 @@ cameras:
   intrinsics_momentum: 0.98  # Adam beta1 of the focal and principal-point steps (shared, weakly observable)
   condition: true         # scale steps so a unit step moves points ~1 px for every parameter
   lr_decay: 0.1           # final lr / initial lr of the exponential schedule, all groups, in (0, 1]
+  polish_every: 0         # every N steps after the warm-up (and at the end): camera-only epochs, splats held; 0 = never
+  polish_epochs: 3        # epochs (every image once) of each polish, rates decaying 10x
+  polish_intrinsics: true # focal length and principal point move in the polish too
 
 optim:
   steps: 3000             # optimisation steps (> 0)

@@ -163,6 +163,12 @@ class CamerasConfig:
     intrinsics_momentum: float = 0.98  # Adam beta1 of the focal and principal-point steps
     condition: bool = True  # scale steps so a unit step moves points ~1 px for every parameter
     lr_decay: float = 0.1  # final lr / initial lr (exponential schedule), all groups
+    # block steps: every N steps after the warm-up (and once at the end), `polish_epochs` epochs
+    # of camera-only steps with the splats held, so the cameras reach the optimum of the current
+    # splats before the splats adapt to them again; 0 = never
+    polish_every: int = 0
+    polish_epochs: int = 3
+    polish_intrinsics: bool = True  # the focal length and principal point move in those epochs too
 
     def _check(self, c: _Checker) -> None:
         for i, name in enumerate(self.fixed_images):
@@ -178,6 +184,8 @@ class CamerasConfig:
         for name in ("lr_pose", "lr_focal", "lr_pp"):
             c.at_least(name, 0.0)
         c.between("lr_decay", 0.0, 1.0, lo_open=True)
+        c.at_least("polish_every", 0)
+        c.at_least("polish_epochs", 1)
 
     @property
     def any_refined(self) -> bool:

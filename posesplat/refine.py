@@ -167,6 +167,7 @@ class Refiner:
         self.skipped: list[dict] = []
         self.history: list[dict] = []
         self.warmup_eval: Optional[dict] = None
+        self.polish_s = 0.0  # seconds in camera-only polish epochs
 
     def _splat_optimizer(self) -> torch.optim.Adam:
         s = self.cfg.splats
@@ -262,13 +263,7 @@ class Refiner:
             self.densifier.update(out, grad_scale=0.5 * max(w, h))  # NDC units, as 3DGS
         self.opt.step()
         if self.cam_opt is not None and step >= cfg.cameras.warmup:
-            before = self.cams.pose_delta.detach().clone()
-            self.cam_opt.step()  # momentum moves every image, not only this one: check them all
-            behind = self._behind_the_scene()
-            if behind.any():
-                with torch.no_grad():
-                    self.cams.pose_delta[behind] = before[behind]
-                self._reject(step, int(behind.nonzero()[0]), "camera driven behind the scene")
+            if not self._step_cameras(self.cam_opt, step):
                 info["skipped"] = True
         if self.exposure is not None:
             self.exp_opt.step()
@@ -277,6 +272,64 @@ class Refiner:
             info["psnr"] = psnr(img.detach().clamp(0, 1), target)
         info["gaussians"] = len(self.splats)
         return info
+
+    def _step_cameras(self, opt: torch.optim.Optimizer, step: int) -> bool:
+        """One camera optimiser step; images it throws behind the scene are put back (False)."""
+        before = self.cams.pose_delta.detach().clone()
+        opt.step()  # momentum moves every image, not only this one: check them all
+        behind = self._behind_the_scene()
+        if not behind.any():
+            return True
+        with torch.no_grad():
+            self.cams.pose_delta[behind] = before[behind]
+        self._reject(step, int(behind.nonzero()[0]), "camera driven behind the scene")
+        return False
+
+    def _polish_due(self, step: int) -> bool:
+        c = self.cfg.cameras
+        if self.cam_opt is None or not c.polish_every or step <= c.warmup:
+            return False
+        return step == self.cfg.optim.steps or (step - c.warmup) % c.polish_every == 0
+
+    def polish_cameras(self, step: int) -> None:
+        """``cameras.polish_epochs`` epochs of camera-only steps (every image once an epoch) with
+        the splats, background and exposure held, at the pyramid level and SH degree of ``step``.
+
+        Joint steps let the splats absorb part of each camera's error at every visit; here the
+        cameras move to the optimum of the splats as they are. A fresh Adam each time (nothing to
+        checkpoint), its rates from the schedule at ``step``, decaying 10x over the epochs."""
+        c, o = self.cfg.cameras, self.cfg.optim
+        t0 = time.perf_counter()
+        factor = o.pyramid_factor(min(step, o.steps - 1))
+        degree = active_sh_degree(step, self.cfg.splats.sh_every, self.cfg.splats.sh_degree)
+        groups = [{"params": g["params"], "lr": g["lr"], "betas": g["betas"], "name": g["name"]}
+                  for g in self.cam_opt.param_groups if c.polish_intrinsics or g["name"] == "pose"]
+        if not groups:
+            return
+        opt = torch.optim.Adam(groups)
+        base = [g["lr"] for g in opt.param_groups]
+        held = [p for p in [*self.splats.parameters(), self.background] if p.requires_grad]
+        for p in held:
+            p.requires_grad_(False)
+        try:
+            n = len(self.scene)
+            for epoch in range(c.polish_epochs):
+                for g, lr in zip(opt.param_groups, base):
+                    g["lr"] = lr * 0.1 ** (epoch / max(1, c.polish_epochs - 1))
+                for index in torch.randperm(n, generator=self.gen).tolist():
+                    _, target, img = self.render_view(index, factor, sh_degree=degree)
+                    loss = self._loss(img, target)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    if not (math.isfinite(float(loss.detach())) and self._finite_grads()):
+                        self._reject(step, index, "non-finite loss or gradient (camera polish)")
+                        continue
+                    self._step_cameras(opt, step)
+        finally:
+            for p in held:
+                p.requires_grad_(True)
+            self._zero_grad()
+        self.polish_s += time.perf_counter() - t0
 
     def _reject(self, step: int, index: int, why: str) -> None:
         """Record a rejected step; many in a short while stop the run with a diagnosis."""
@@ -335,6 +388,8 @@ class Refiner:
             step = self.step
             if step == cfg.cameras.warmup and self.warmup_eval is None:
                 self.warmup_eval = self.evaluate(refined=False)
+            if self._polish_due(step):
+                self.polish_cameras(step)
             if not self.order:
                 self.order = torch.randperm(n, generator=self.gen).tolist()
             info = self.train_step(step, self.order.pop())
@@ -351,6 +406,9 @@ class Refiner:
                 raise Interrupted(f"stopped at step {self.step} of {cfg.optim.steps}")
         if self.warmup_eval is None:
             self.warmup_eval = self.evaluate(refined=False)
+        if self._polish_due(self.step):
+            self.polish_cameras(self.step)
+            self.elapsed = time.perf_counter() - t0
         return self.finish(self.elapsed)
 
     def request_stop(self) -> None:
@@ -377,7 +435,7 @@ class Refiner:
             "exp_opt": self.exp_opt.state_dict() if self.exposure is not None else None,
             "densifier": dens,
             "gen": self.gen.get_state(),
-            "skipped": self.skipped, "warmup_eval": self.warmup_eval,
+            "skipped": self.skipped, "warmup_eval": self.warmup_eval, "polish_s": self.polish_s,
         }
 
     def load_state_dict(self, st: dict) -> None:
@@ -403,6 +461,7 @@ class Refiner:
         self.gen.set_state(st["gen"])
         self.step, self.elapsed, self.order = int(st["step"]), float(st["elapsed"]), list(st["order"])
         self.skipped, self.warmup_eval = list(st["skipped"]), st["warmup_eval"]
+        self.polish_s = float(st.get("polish_s", 0.0))
 
     @torch.no_grad()
     def finish(self, train_s: float) -> RefineResult:
@@ -458,7 +517,7 @@ class Refiner:
             "skipped_steps": self.skipped,
             "gaussians": len(self.splats),
             "conditioning_px_per_unit": self.hints,
-            "time_s": {"train": train_s},
+            "time_s": {"train": train_s, "camera_polish": self.polish_s},
         }
         return RefineResult(viewmats=viewmats, intrinsics=intrinsics, splats=self.splats,
                             background=self.background.detach().clone(), report=report)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+import pytest
 import torch
 
 from posesplat.config import apply_overrides, load_config
@@ -27,3 +29,80 @@ def test_hold_means_until_keeps_the_splat_centres_then_lets_them_go(tmp_path_fac
     r.train_step(4, 4)
     r.train_step(5, 5)
     assert not torch.equal(r.splats.means.detach(), start), "the centres stayed held after the step"
+
+
+def _demo_refiner(tmp_path_factory, overrides):
+    demo = tmp_path_factory.getbasetemp() / "posesplat-demo-scene"
+    if not (demo / "sparse" / "0").is_dir():
+        make_demo(demo)
+    cfg = apply_overrides(load_config(None), ["data.downscale=2", "optim.threads=1", "splats.densify_from=1000",
+                                              "splats.densify_until=1000", "optim.coarse_to_fine=[1]"] + overrides)
+    return Refiner(Scene.load(demo / "sparse" / "0", demo / "images", downscale=2), cfg)
+
+
+def test_camera_polish_moves_only_the_cameras_and_lowers_the_loss(tmp_path_factory):
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=0", "cameras.polish_epochs=2"])
+    for step in range(40):
+        r.train_step(step, step % len(r.scene))
+    splats = {k: v.detach().clone() for k, v in r.splats.params().items()}
+    background = r.background.detach().clone()
+    cams = [p.detach().clone() for p in r.cams.parameters()]
+    before = r.evaluate()["loss"]
+    r.polish_cameras(40)
+    assert all(torch.equal(v, splats[k]) for k, v in r.splats.params().items()), "the splats moved"
+    assert torch.equal(r.background.detach(), background)
+    assert all(not torch.equal(p, q) for p, q in zip(r.cams.parameters(), cams)), "a camera group stayed"
+    assert all(p.requires_grad for p in r.splats.parameters()), "the splats stayed frozen"
+    after = r.evaluate()["loss"]
+    assert after < before, (before, after)
+
+
+def test_camera_polish_runs_every_n_steps_after_the_warmup_and_at_the_end(tmp_path_factory, monkeypatch):
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=5", "cameras.polish_every=4", "optim.steps=15",
+                                         "cameras.polish_epochs=1", "rerun.enabled=false"])
+    calls = []
+    monkeypatch.setattr(r, "polish_cameras", lambda step: calls.append(step))
+    r.run()
+    assert calls == [9, 13, 15]
+
+
+def test_camera_polish_of_poses_only_holds_the_intrinsics(tmp_path_factory):
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=0", "cameras.polish_epochs=1",
+                                         "cameras.polish_intrinsics=false"])
+    for step in range(10):
+        r.train_step(step, step % len(r.scene))
+    K = r.cams.camera_intrinsics().detach().clone()
+    V = r.cams.viewmats().detach().clone()
+    r.polish_cameras(10)
+    assert torch.equal(r.cams.camera_intrinsics().detach(), K)
+    assert not torch.equal(r.cams.viewmats().detach(), V)
+
+
+@pytest.mark.parametrize("stop_after", [14, 17])
+def test_a_resumed_run_with_camera_polish_ends_bit_for_bit_as_an_uninterrupted_one(tmp_path_factory, stop_after):
+    """Polishes at steps 11, 17, 23, 29 and the end; stopped after step 14, or right before the
+    polish of step 17, then resumed from the checkpoint's state."""
+    from posesplat.refine import Interrupted
+
+    over = ["cameras.warmup=5", "cameras.polish_every=6", "cameras.polish_epochs=1", "optim.steps=30",
+            "rerun.enabled=false"]
+    whole = _demo_refiner(tmp_path_factory, over).run()
+
+    first = _demo_refiner(tmp_path_factory, over)
+    saved = {}
+
+    def stop(r, info):
+        if info["step"] + 1 == stop_after:
+            r.request_stop()
+
+    first.on_step = stop
+    with pytest.raises(Interrupted):
+        first.run(checkpoint=lambda r: saved.update(state=r.state_dict()))
+    assert saved["state"]["step"] == stop_after
+    second = _demo_refiner(tmp_path_factory, over)
+    second.load_state_dict(saved["state"])
+    resumed = second.run()
+    assert all(np.array_equal(whole.viewmats[k], resumed.viewmats[k]) for k in whole.viewmats)
+    assert whole.intrinsics == resumed.intrinsics
+    assert torch.equal(whole.splats.means, resumed.splats.means)
+    assert whole.report["time_s"]["camera_polish"] > 0
