@@ -19,6 +19,6 @@ variants:
   - name: default
     set: []
   - name: poses-only
-    set: [cameras.focal=false, cameras.principal_point=false]
+    set: [cameras.focal=false, cameras.principal_point=false, cameras.polish_every=300]  # = configs/poses-only.yaml
   - name: held-centres   # splat centres held at the SfM points, cameras start early (README: Accuracy)
     set: [splats.lr_means=0, cameras.warmup=50]
