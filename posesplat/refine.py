@@ -300,6 +300,7 @@ class Refiner:
         checkpoint), its rates from the schedule at ``step``, decaying 10x over the epochs."""
         c, o = self.cfg.cameras, self.cfg.optim
         t0 = time.perf_counter()
+        self._set_lrs(min(step, o.steps - 1))
         factor = o.pyramid_factor(min(step, o.steps - 1))
         degree = active_sh_degree(step, self.cfg.splats.sh_every, self.cfg.splats.sh_degree)
         groups = [{"params": g["params"], "lr": g["lr"], "betas": g["betas"], "name": g["name"]}
