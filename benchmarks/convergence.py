@@ -21,49 +21,29 @@ import math
 import time
 
 import numpy as np
-import torch
 
-from posesplat.cameras import rotation_angle_deg
 from posesplat.config import apply_overrides, load_config
-from posesplat.metrics import scene_scale, umeyama
+from posesplat.metrics import pose_errors, with_cameras
 from posesplat.refine import Refiner
 from posesplat.scene import Scene
 
 
-def centres(V: torch.Tensor) -> np.ndarray:
-    """[N,3] camera centres of world-to-camera matrices [N,4,4]."""
-    V = V.detach().double()
-    return (-(V[:, :3, :3].transpose(1, 2) @ V[:, :3, 3:])[..., 0]).numpy()
-
-
 class Scorer:
-    """Errors of a Refiner's current cameras against a reference scene (images matched by name)."""
+    """Errors of a Refiner's current cameras against a reference scene (images matched by name),
+    by ``metrics.pose_errors`` on the input model carrying those cameras (as ``eval`` scores)."""
 
     def __init__(self, scene: Scene, reference: Scene):
-        row = {im.name: k for k, im in enumerate(reference.images)}
-        missing = [im.name for im in scene.images if im.name not in row]
+        names = {im.name for im in reference.images}
+        missing = [im.name for im in scene.images if im.name not in names]
         if missing:
             raise SystemExit(f"convergence: image {missing[0]!r} is not in the reference model")
-        order = [row[im.name] for im in scene.images]
-        self.V = reference.viewmats().double()[order]
-        self.c = centres(self.V)
-        self.size = scene_scale(self.c)
-        cams = [reference.images[k].camera_id for k in order]
-        self.K = torch.tensor([reference.cameras[c].full_intrinsics for c in cams], dtype=torch.float64)
+        self.model, self.reference = scene.reconstruction, reference.reconstruction
 
     def __call__(self, refiner: Refiner) -> dict:
         cams = refiner.cams
-        V = cams.viewmats().detach()
-        c = centres(V)
-        sim = umeyama(c, self.c)
-        R = V[:, :3, :3].numpy() @ sim.rotation.T  # predicted rotations carried into the reference frame
-        rot = rotation_angle_deg(self.V[:, :3, :3].numpy() @ np.transpose(R, (0, 2, 1)))
-        trans = np.linalg.norm(sim.scale * c @ sim.rotation.T + sim.translation - self.c, axis=1) / self.size
-        K = torch.stack([cams.intrinsics(k) for k in range(cams.num_images)]).detach()
-        focal = 100 * torch.maximum((K[:, 0] / self.K[:, 0] - 1).abs(), (K[:, 1] / self.K[:, 1] - 1).abs())
-        pp = torch.hypot(K[:, 2] - self.K[:, 2], K[:, 3] - self.K[:, 3])
-        return {"rotation_deg": float(np.median(rot)), "translation_rel": float(np.median(trans)),
-                "focal_pct": float(focal.median()), "pp_px": float(pp.median())}
+        pred = with_cameras(self.model, viewmats=cams.export_viewmats(), intrinsics=cams.export_intrinsics())
+        errors = pose_errors(pred, self.reference)
+        return {k: errors[k]["median"] for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px")}
 
 
 def main() -> None:

@@ -12,10 +12,15 @@ from posesplat.refine import Refiner
 from posesplat.scene import Scene
 
 
-def test_hold_means_until_keeps_the_splat_centres_then_lets_them_go(tmp_path_factory):
+def _demo_dir(tmp_path_factory):
     demo = tmp_path_factory.getbasetemp() / "posesplat-demo-scene"
     if not (demo / "sparse" / "0").is_dir():
         make_demo(demo)
+    return demo
+
+
+def test_hold_means_until_keeps_the_splat_centres_then_lets_them_go(tmp_path_factory):
+    demo = _demo_dir(tmp_path_factory)
     cfg = apply_overrides(load_config(None), ["splats.hold_means_until=4", "splats.densify_from=1000",
                                               "splats.densify_until=1000", "cameras.warmup=0", "data.downscale=4",
                                               "optim.threads=1"])
@@ -32,9 +37,7 @@ def test_hold_means_until_keeps_the_splat_centres_then_lets_them_go(tmp_path_fac
 
 
 def _demo_refiner(tmp_path_factory, overrides):
-    demo = tmp_path_factory.getbasetemp() / "posesplat-demo-scene"
-    if not (demo / "sparse" / "0").is_dir():
-        make_demo(demo)
+    demo = _demo_dir(tmp_path_factory)
     cfg = apply_overrides(load_config(None), ["data.downscale=2", "optim.threads=1", "splats.densify_from=1000",
                                               "splats.densify_until=1000", "optim.coarse_to_fine=[1]"] + overrides)
     return Refiner(Scene.load(demo / "sparse" / "0", demo / "images", downscale=2), cfg)
