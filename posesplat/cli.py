@@ -167,6 +167,10 @@ def _progress(cfg, quiet: bool):
             bar.set_postfix(loss=f"{info['loss']:.4f}", psnr=f"{info.get('psnr', float('nan')):.2f}",
                             n=info.get("gaussians", 0), refresh=False)
 
+    def phase(name, done, of):  # after the steps: the bar is full, its label counts on
+        bar.set_description_str(f"{name} {done}/{of}")
+
+    update.phase = phase
     return update, bar
 
 
@@ -208,7 +212,8 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
             logger = RerunLogger(scene, cfg, save_path=stage / "refine.rrd" if (rerun and cfg.rerun.enabled) else None,
                                  live=rerun_live, reference=ref_rec)
         try:
-            refiner = Refiner(scene, cfg, progress=update, on_step=logger.on_step if logger else None)
+            refiner = Refiner(scene, cfg, progress=update, on_step=logger.on_step if logger else None,
+                              on_phase=update.phase if update else None)
             ckpt, cfg_dict = checkpoint_path(out), to_dict(cfg)
             if resume:
                 refiner.load_state_dict(_load_checkpoint(ckpt, cfg_dict))
@@ -291,7 +296,7 @@ def main_refine(argv: Sequence[str]) -> int:
     debug = a.debug
     try:
         overrides = list(a.overrides)
-        reference = None
+        reference, base = None, None
         if a.demo:
             from .demo import make_demo
 
@@ -308,7 +313,8 @@ def main_refine(argv: Sequence[str]) -> int:
                 print(f"building the demo scene in {scene_dir} ...", file=sys.stderr)
                 make_demo(scene_dir)
             model, images, reference = scene_dir / "sparse" / "0", scene_dir / "images", scene_dir / "reference" / "0"
-            overrides = DEMO_OVERRIDES + overrides
+            # the demo's settings replace the defaults; a --config file and --set go over them
+            base = apply_overrides(load_config(None), DEMO_OVERRIDES)
         else:
             if not a.model or not a.images or not a.out:
                 p.error("MODEL, --images and --out are required (or --demo)")
@@ -317,7 +323,7 @@ def main_refine(argv: Sequence[str]) -> int:
             overrides.append(f"optim.seed={a.seed}")
         if a.threads is not None:
             overrides.append(f"optim.threads={a.threads}")
-        cfg = apply_overrides(load_config(a.config), overrides)
+        cfg = apply_overrides(load_config(a.config, base), overrides)
         if a.rerun and a.rerun[0] not in ("spawn", "connect"):
             p.error(f"--rerun takes 'spawn' or 'connect [ADDR]', got {a.rerun[0]!r}")
         try:

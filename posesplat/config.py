@@ -169,6 +169,9 @@ class CamerasConfig:
     polish_every: int = 0
     polish_epochs: int = 3
     polish_intrinsics: bool = True  # the focal length and principal point move in those epochs too
+    # after the last step (and the last polish): Levenberg-Marquardt iterations on each image's
+    # pose with the splats held (12 renders per iteration and image); 0 = none
+    lm_iterations: int = 3
 
     def _check(self, c: _Checker) -> None:
         for i, name in enumerate(self.fixed_images):
@@ -186,6 +189,7 @@ class CamerasConfig:
         c.between("lr_decay", 0.0, 1.0, lo_open=True)
         c.at_least("polish_every", 0)
         c.at_least("polish_epochs", 1)
+        c.at_least("lm_iterations", 0)
 
     @property
     def any_refined(self) -> bool:
@@ -411,20 +415,22 @@ class ExperimentConfig:
 # ------------------------------------------------------------------------------------------------
 
 
-def load_config(path: str | os.PathLike | None) -> Config:
-    """Load a run config from YAML, merged over the defaults; ``None`` gives the defaults."""
+def load_config(path: str | os.PathLike | None, base: Config | None = None) -> Config:
+    """Load a run config from YAML, merged over ``base`` (default: the defaults); ``None`` gives
+    ``base``."""
     if path is None:
-        return Config().validate()
+        return (base or Config()).validate()
     source = os.fspath(path)
     data = _read_yaml(source)
-    return config_from_dict(data, source)
+    return config_from_dict(data, source, base)
 
 
-def config_from_dict(data: Any, source: str | None = None) -> Config:
-    """A validated `Config` from a (partial) mapping of sections, merged over the defaults."""
+def config_from_dict(data: Any, source: str | None = None, base: Config | None = None) -> Config:
+    """A validated `Config` from a (partial) mapping of sections, merged over ``base`` (default:
+    the defaults)."""
     if data is None:
         data = {}
-    merged = _merge(to_dict(Config()), data, Config, "", source)
+    merged = _merge(to_dict(base or Config()), data, Config, "", source)
     return _build(Config, merged, "", source).validate(source)
 
 

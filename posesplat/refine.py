@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
 from .config import Config
 from .gaussians import Densifier, MCMCDensifier, Splats, active_sh_degree
+from .lm import levenberg_marquardt
 from .metrics import psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale, umeyama
 from .render import render, set_num_threads
 from .scene import Scene, points3d
@@ -86,17 +87,23 @@ def _transform_splats(splats: Splats, s: float, R: torch.Tensor, t: torch.Tensor
     splats.quats.copy_(_quat_mul(_quat_of(R).to(dt).expand_as(splats.quats), splats.quats))
 
 
+def _finite_mean(values) -> Optional[float]:
+    v = [x for x in values if math.isfinite(x)]
+    return float(np.mean(v)) if v else None
+
+
 class Refiner:
     """Joint refinement of splats and cameras of one :class:`Scene` with one :class:`Config`.
 
     ``on_step(step, info)`` (optional) is called after every step with a dict of scalars; a
-    logger (e.g. Rerun) hooks in there. ``on_eval`` gets renders for inspection.
+    logger (e.g. Rerun) hooks in there. ``on_phase(name,
+    done, of)`` (optional) tells the progress of the work after the steps (the pose LM).
     """
 
     def __init__(self, scene: Scene, cfg: Config, *, on_step: Optional[Callable] = None,
-                 progress: Optional[Callable] = None):
+                 progress: Optional[Callable] = None, on_phase: Optional[Callable] = None):
         self.scene, self.cfg = scene, cfg
-        self.on_step, self.progress = on_step, progress
+        self.on_step, self.progress, self.on_phase = on_step, progress, on_phase
         self.gen = torch.Generator().manual_seed(cfg.optim.seed)
         torch.manual_seed(cfg.optim.seed)
         threads = cfg.optim.threads or os.cpu_count() or 1
@@ -168,6 +175,8 @@ class Refiner:
         self.history: list[dict] = []
         self.warmup_eval: Optional[dict] = None
         self.polish_s = 0.0  # seconds in camera-only polish epochs
+        self.lm_s = 0.0  # seconds in the final Levenberg-Marquardt pose steps
+        self.lm_costs: list[tuple[float, float]] = []  # per image: mean Huber loss before, after
 
     def _splat_optimizer(self) -> torch.optim.Adam:
         s = self.cfg.splats
@@ -332,6 +341,34 @@ class Refiner:
             self._zero_grad()
         self.polish_s += time.perf_counter() - t0
 
+    @torch.no_grad()
+    def lm_poses(self) -> None:
+        """``cameras.lm_iterations`` Levenberg-Marquardt iterations on every free image's pose
+        (:func:`posesplat.lm.levenberg_marquardt`), the splats, background, exposure and
+        intrinsics held, at the working resolution. A pose the step would throw behind the scene
+        (as :meth:`_behind_the_scene` tells) is a rejected step."""
+        t0 = time.perf_counter()
+        cams = self.cams
+        for index in range(len(self.scene)):
+            if not bool(cams.pose_free[index, 0]):
+                continue
+            x0 = cams.pose_delta[index].detach().clone()
+            target = self._target(index, 1)
+
+            def residual(x: torch.Tensor):
+                cams.pose_delta[index] = x
+                if bool(self._behind_the_scene()[index]):
+                    return None
+                _, _, img = self.render_view(index, 1)
+                return (img - target).reshape(-1)
+
+            x, before, after = levenberg_marquardt(residual, x0, iterations=self.cfg.cameras.lm_iterations)
+            cams.pose_delta[index] = x
+            self.lm_costs.append((before, after))
+            if self.on_phase is not None:
+                self.on_phase("poses (LM)", index + 1, len(self.scene))
+        self.lm_s += time.perf_counter() - t0
+
     def _reject(self, step: int, index: int, why: str) -> None:
         """Record a rejected step; many in a short while stop the run with a diagnosis."""
         name = self.scene.images[index].name
@@ -409,6 +446,9 @@ class Refiner:
             self.warmup_eval = self.evaluate(refined=False)
         if self._polish_due(self.step):
             self.polish_cameras(self.step)
+            self.elapsed = time.perf_counter() - t0
+        if cfg.cameras.lm_iterations and cfg.cameras.poses and self.step >= cfg.cameras.warmup:
+            self.lm_poses()
             self.elapsed = time.perf_counter() - t0
         return self.finish(self.elapsed)
 
@@ -518,7 +558,12 @@ class Refiner:
             "skipped_steps": self.skipped,
             "gaussians": len(self.splats),
             "conditioning_px_per_unit": self.hints,
-            "time_s": {"train": train_s, "camera_polish": self.polish_s},
+            "time_s": {"train": train_s, "camera_polish": self.polish_s, "camera_lm": self.lm_s},
+            # the final pose Levenberg-Marquardt (cameras.lm_iterations): mean Huber loss of the
+            # photometric residual over the images it moved, before and after (null: it did not run)
+            "pose_lm": {"iterations": self.cfg.cameras.lm_iterations, "images": len(self.lm_costs),
+                        "loss_before": _finite_mean([b for b, _ in self.lm_costs]),
+                        "loss_after": _finite_mean([a for _, a in self.lm_costs])},
         }
         return RefineResult(viewmats=viewmats, intrinsics=intrinsics, splats=self.splats,
                             background=self.background.detach().clone(), report=report)

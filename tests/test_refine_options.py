@@ -109,3 +109,48 @@ def test_a_resumed_run_with_camera_polish_ends_bit_for_bit_as_an_uninterrupted_o
     assert whole.intrinsics == resumed.intrinsics
     assert torch.equal(whole.splats.means, resumed.splats.means)
     assert whole.report["time_s"]["camera_polish"] > 0
+
+
+def test_pose_lm_moves_only_the_free_poses_and_brings_a_knocked_pose_back(tmp_path_factory, monkeypatch):
+    """Image 0's target is rendered from the trained splats at its trained pose, so that pose is
+    the exact optimum; knocked off it by ~2 px of motion, LM must come back to it."""
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=0", "cameras.lm_iterations=4"])
+    for step in range(60):
+        r.train_step(step, step % len(r.scene))
+    r.cams.set_fixed_images([1])
+    trained = r.cams.pose_delta.detach().clone()
+    with torch.no_grad():
+        exact = r.render_view(0, 1)[2].detach().clone()
+    real_target = r._target
+    monkeypatch.setattr(r, "_target", lambda i, f: exact if (i, f) == (0, 1) else real_target(i, f))
+    knock = torch.tensor([1.0, -1.0, 0.5, 1.0, 1.0, -0.5], dtype=torch.float64)  # units: ~px of motion
+    with torch.no_grad():
+        r.cams.pose_delta[0] += knock
+    splats = {k: v.detach().clone() for k, v in r.splats.params().items()}
+    K = r.cams.camera_intrinsics().detach().clone()
+    V1 = r.cams.viewmats()[1].detach().clone()
+    r.lm_poses()
+    assert all(torch.equal(v, splats[k]) for k, v in r.splats.params().items()), "the splats moved"
+    assert torch.equal(r.cams.camera_intrinsics().detach(), K), "the intrinsics moved"
+    assert torch.equal(r.cams.viewmats()[1].detach(), V1), "a fixed image moved"
+    assert len(r.lm_costs) == len(r.scene) - 1
+    assert all(after <= before for before, after in r.lm_costs)
+    back = float(torch.linalg.norm(r.cams.pose_delta[0].detach() - trained[0]))
+    assert back < 0.05 * float(torch.linalg.norm(knock)), back
+    assert r.lm_costs[0][1] < 0.01 * r.lm_costs[0][0], r.lm_costs[0]
+
+
+def test_pose_lm_runs_once_after_the_loop_and_lands_in_the_report(tmp_path_factory, monkeypatch):
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=2", "optim.steps=6", "cameras.lm_iterations=1",
+                                         "rerun.enabled=false"])
+    calls = []
+    real = r.lm_poses
+    monkeypatch.setattr(r, "lm_poses", lambda: (calls.append(r.step), real()))
+    report = r.run().report
+    assert calls == [6]
+    assert report["pose_lm"]["images"] == len(r.scene) and report["time_s"]["camera_lm"] > 0
+    assert report["pose_lm"]["loss_after"] <= report["pose_lm"]["loss_before"]
+    off = _demo_refiner(tmp_path_factory, ["cameras.warmup=2", "optim.steps=6", "cameras.lm_iterations=0",
+                                           "rerun.enabled=false"])
+    monkeypatch.setattr(off, "lm_poses", lambda: calls.append("off"))
+    assert off.run().report["pose_lm"]["images"] == 0 and calls == [6]
