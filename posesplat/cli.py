@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import shutil
@@ -416,10 +417,10 @@ def main_eval(argv: Sequence[str]) -> int:
     p.add_argument("--debug", action="store_true")
     a = p.parse_args(argv)
     try:
-        pred, _ = load_model(a.pred)
-        ref, _ = load_model(a.ref)
+        pred, _ = load_model(a.pred, need_points=False)  # scoring needs cameras only
+        ref, _ = load_model(a.ref, need_points=False)
         err = pose_errors(pred, ref)
-        before = pose_errors(load_model(a.before)[0], ref) if a.before else None
+        before = pose_errors(load_model(a.before, need_points=False)[0], ref) if a.before else None
     except (InputError, ValueError) as e:  # ValueError: fewer than 3 images in common
         if a.debug:
             raise
@@ -444,8 +445,13 @@ def errors_markdown(err: dict) -> str:
     for k, unit in (("rotation_deg", "deg"), ("translation_rel", "x scene size"), ("focal_pct", "%"), ("pp_px", "px")):
         v = err[k]
         rows.append(f"| {k} ({unit}) | {v['mean']:.4g} | {v['median']:.4g} | {v['max']:.4g} |")
+    c = err["common_rotation"]
+    rows.append(f"| rotation without the common turn (deg) | {c['rotation_deg_without_common']['mean']:.4g} | "
+                f"{c['rotation_deg_without_common']['median']:.4g} | {c['rotation_deg_without_common']['max']:.4g} |")
     rows.append(f"\nimages: {err['num_images']}, under 0.1 deg: {100 * r['frac_below_0.1deg']:.0f}%, "
-                f"under 1 deg: {100 * r['frac_below_1deg']:.0f}%")
+                f"under 1 deg: {100 * r['frac_below_1deg']:.0f}%; the turn all cameras share in their own "
+                f"frames: {math.hypot(*c['deg'][:2]):.3g} deg of tilt/pan, which makes up for a principal point "
+                f"({c['as_pp_px'][0]:.3g}, {c['as_pp_px'][1]:.3g}) px off the reference's")
     return "\n".join(rows)
 
 

@@ -12,6 +12,12 @@ Definitions (used by the report and the benchmarks):
 - Focal error: ``100 * max(|fx/fx_ref - 1|, |fy/fy_ref - 1|)`` percent.
 - Principal-point error: ``|(cx, cy) - (cx_ref, cy_ref)|`` in pixels of the reference camera's
   image (a predicted camera of another size is first scaled to the reference size).
+- Common rotation: the mean over images of each image's residual rotation in its own camera frame
+  (rotation vector of ``R_pred R^T R_ref^T``, degrees). A turn that every camera shares in its own
+  frame trades with a principal-point offset (a tilt by ``a`` moves the image by ``fy tan a``,
+  as moving ``cy`` does), which feature tracks and photos barely tell apart; so ``pose_errors``
+  also gives the rotation error with that common turn removed, and ``as_pp_px``: the offset of the
+  predicted principal point from the reference's that the turn makes up for.
 """
 
 from __future__ import annotations
@@ -141,11 +147,12 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
     size = scene_scale(cr)
     aligned = sim.apply(cp)
     per_image = {}
-    rot, trans, foc, pp = [], [], [], []
+    rot, trans, foc, pp, vecs = [], [], [], [], []
     for k, name in enumerate(names):
         Rp = pred.image(pid[k]).cam_from_world().rotation.matrix()
         Rr = ref.image(rid[k]).cam_from_world().rotation.matrix()
         r_err = float(rotation_angle_deg(Rr @ (Rp @ sim.rotation.T).T))
+        vecs.append(_rotvec(Rp @ sim.rotation.T @ Rr.T))
         t_err = float(np.linalg.norm(aligned[k] - cr[k]) / size)
         cam_p, cam_r = pred.image(pid[k]).camera, ref.image(rid[k]).camera
         Kp = np.array(pinhole_intrinsics(cam_p))
@@ -169,8 +176,32 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
         "translation_rel": _stats(trans),
         "focal_pct": _stats(foc),
         "pp_px": _stats(pp),
+        "common_rotation": _common_rotation(np.array(vecs), Kr),
         "per_image": per_image,
     }
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """[3] rotation vector (radians) of a rotation matrix, via pycolmap's quaternion."""
+    x, y, z, w = np.asarray(pycolmap.Rotation3d(np.ascontiguousarray(R, dtype=np.float64)).quat, dtype=np.float64)
+    if w < 0:
+        x, y, z, w = -x, -y, -z, -w
+    v = np.array([x, y, z])
+    n = float(np.linalg.norm(v))
+    return v * (2 * math.atan2(n, w) / n) if n > 1e-15 else 2 * v
+
+
+def _common_rotation(vecs: np.ndarray, K_ref) -> dict:
+    """The turn all cameras share in their own frames (module docstring), from per-image residual
+    rotation vectors [M,3] (radians, camera frame), and the rotation errors without it."""
+    mean = vecs.mean(0)
+    rest = np.degrees(np.linalg.norm(vecs - mean, axis=1))
+    fx, fy = float(K_ref[0]), float(K_ref[1])
+    # a turn b about the camera's y axis moves the image by fx tan b in x, a turn a about x by
+    # -fy tan a in y: they make up for a principal point moved the other way
+    pp_equiv = [-fx * math.tan(float(mean[1])), fy * math.tan(float(mean[0]))]
+    return {"deg": [float(v) for v in np.degrees(mean)], "as_pp_px": pp_equiv,
+            "rotation_deg_without_common": _stats(rest)}
 
 
 def psnr(a, b, max_val: float = 1.0, mask=None) -> float:

@@ -562,7 +562,7 @@ def _model_file(path: Path, fmt: str, name: str) -> Path:
     return path / f"{name}{_EXT[fmt]}"
 
 
-def _precheck(path: Path, fmt: str) -> _RawModel:
+def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
     raw = _RawModel()
     rig_present = [n for n in _RIG_FILES if _model_file(path, fmt, n).is_file()]
     if len(rig_present) == 1:
@@ -626,12 +626,13 @@ def _precheck(path: Path, fmt: str) -> _RawModel:
                 raise InputError(f_img, f"image {iid} ({name}) belongs to no frame of {f_frm.name}")
 
     # points
-    if raw.point_ids is None or len(raw.point_ids) == 0:
+    no_points = raw.point_ids is None or len(raw.point_ids) == 0
+    if no_points and need_points:
         raise InputError(f_pts, "has no 3D points (the splats are initialised from them)")
-    uniq, counts = np.unique(raw.point_ids, return_counts=True)
+    uniq, counts = np.unique(raw.point_ids if not no_points else np.zeros(0, np.int64), return_counts=True)
     if np.any(counts > 1):
         raise InputError(f_pts, f"point id {int(uniq[counts > 1][0])} appears twice")
-    bad = ~np.all(np.isfinite(raw.point_xyz), axis=1)
+    bad = ~np.all(np.isfinite(raw.point_xyz), axis=1) if not no_points else np.zeros(0, bool)
     if np.any(bad):
         raise InputError(f_pts, f"NaN or inf in the position of point {int(raw.point_ids[np.argmax(bad)])}")
     if len(raw.track_images):
@@ -660,17 +661,18 @@ def _precheck(path: Path, fmt: str) -> _RawModel:
     return raw
 
 
-def load_model(path: str | os.PathLike) -> tuple[pycolmap.Reconstruction, str]:
+def load_model(path: str | os.PathLike, need_points: bool = True) -> tuple[pycolmap.Reconstruction, str]:
     """Read and validate the COLMAP model in folder ``path``.
 
     Returns ``(reconstruction, fmt)`` with ``fmt`` ``"bin"`` or ``"txt"`` (write the output in the
     same one). Raises :class:`InputError` naming the file for: a missing, truncated or corrupt file;
     duplicate ids or image names; NaN/inf in a camera, pose or point; a zero or negative focal
-    length; an unsupported camera model; no images; no 3D points; dangling references.
+    length; an unsupported camera model; no images; no 3D points (unless ``need_points`` is
+    false: a model of cameras only, e.g. a reference to score against); dangling references.
     """
     path = Path(path)
     fmt = detect_format(path)
-    _precheck(path, fmt)
+    _precheck(path, fmt, need_points)
     rec = pycolmap.Reconstruction()
     try:
         if fmt == "bin":

@@ -153,6 +153,51 @@ def test_perturb_is_deterministic_and_leaves_input(fox):
         np.testing.assert_allclose(image_pose(z, i), before[i], atol=1e-12)
 
 
+def _turned(rec: pycolmap.Reconstruction, Q: np.ndarray) -> pycolmap.Reconstruction:
+    """A copy of ``rec`` with every camera turned by ``Q`` in its own frame (centres kept)."""
+    from posesplat.scene import set_image_pose
+
+    out = pycolmap.Reconstruction(rec)
+    for iid in out.reg_image_ids():
+        T = image_pose(rec, iid)
+        c = -T[:3, :3].T @ T[:3, 3]
+        R = Q @ T[:3, :3]
+        T2 = np.eye(4)
+        T2[:3, :3], T2[:3, 3] = R, -R @ c
+        set_image_pose(out, iid, T2)
+    return out
+
+
+@needs_data
+def test_the_common_turn_is_found_and_told_as_the_principal_point_shift_it_mimics(fox):
+    q = np.array([0.002, -0.004, 0.001, 1.0])  # x, y, z, w: a turn of ~0.5 deg
+    turned = _turned(fox, pycolmap.Rotation3d(q / np.linalg.norm(q)).matrix())
+    e = pose_errors(turned, fox)
+    c = e["common_rotation"]
+    assert c["rotation_deg_without_common"]["max"] < 1e-6
+    assert math.hypot(*c["deg"]) == pytest.approx(e["rotation_deg"]["median"], rel=1e-6)
+    # with its principal point moved by as_pp_px, a turned camera sees the input optical axis where
+    # the input camera sees it: the turn makes up for that offset (to first order in the turn)
+    fx, fy, cx, cy = pinhole_intrinsics(fox.camera(1))
+    iid = sorted(fox.reg_image_ids())[0]
+    T0, T1 = image_pose(fox, iid), image_pose(turned, iid)
+    p_world = T0[:3, :3].T @ (np.array([0.0, 0.0, 3.0]) - T0[:3, 3])
+    p = T1[:3, :3] @ p_world + T1[:3, 3]
+    seen = np.array([fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy])
+    np.testing.assert_allclose(seen + np.array(c["as_pp_px"]), np.array([cx, cy]), atol=0.05)
+    assert abs(c["as_pp_px"][0]) > 5 and abs(c["as_pp_px"][1]) > 3  # a real shift, not ~0
+
+
+@needs_data
+def test_fox_and_instant_ngp_differ_by_the_turn_their_principal_points_trade_with(fox):
+    """The two references of the fox capture differ by 0.67 deg median rotation; all but 0.04 deg of
+    it is one turn every camera shares, the one that mimics their 15.5 px principal-point offset."""
+    ref = pycolmap.Reconstruction(str(FOX / "reference_ngp"))
+    c = pose_errors(ref, fox)["common_rotation"]
+    assert c["rotation_deg_without_common"]["median"] < 0.05
+    np.testing.assert_allclose(c["as_pp_px"], [554.558 - 540.0, 965.268 - 960.0], atol=1.0)
+
+
 def test_perturb_rotation_about_camera_centre():
     rec = load_model(SACRE / "sparse" / "0")[0] if (SACRE / "sparse" / "0").is_dir() else pytest.skip("no data")
     p = perturb(rec, rot_deg=2.0, trans=0.0, seed=0)

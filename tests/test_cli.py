@@ -1,6 +1,8 @@
-"""refine-cameras: how the command line puts a run's configuration together."""
+"""refine-cameras: what the command line does with good input (its errors: test_cli_errors.py)."""
 
 from __future__ import annotations
+
+from shared_data import FOX, needs
 
 
 def test_a_config_file_given_with_demo_goes_over_the_demo_settings(tmp_path, monkeypatch):
@@ -21,3 +23,18 @@ def test_a_config_file_given_with_demo_goes_over_the_demo_settings(tmp_path, mon
     cfg = seen["cfg"]
     assert (cfg.splats.densify_from, cfg.splats.densify_until, cfg.optim.steps) == (20, 60, 70)
     assert cfg.data.downscale == 1 and cfg.cameras.warmup == 150  # the demo's, where the file is silent
+
+
+@needs(FOX / "sparse" / "0", FOX / "reference_ngp")
+def test_eval_scores_against_a_reference_of_cameras_only(tmp_path, capsys):
+    """instant-ngp's poses of the fox capture come without points; eval needs none."""
+    import json
+
+    from posesplat import cli
+
+    out = tmp_path / "e.json"
+    assert cli.main_eval([str(FOX / "reference_ngp"), str(FOX / "sparse" / "0"), "--json", str(out)]) == 0
+    md = capsys.readouterr().out
+    assert "rotation without the common turn" in md and "makes up for a principal point" in md
+    err = json.loads(out.read_text())
+    assert err["num_images"] == 50 and err["common_rotation"]["rotation_deg_without_common"]["median"] < 0.05
