@@ -14,6 +14,9 @@ feature tracks how well they pin the intrinsics down, with pycolmap's bundle adj
   against the reference re-adjusted to the refined intrinsics (its intrinsics held, poses and points
   re-adjusted), which separates the pose error from the error the intrinsics' offset drags along.
 
+* ``other_reference``: an independent pose set of the capture (fox: instant-ngp's, cameras only)
+  against the model, with the turn all its cameras share (``refine-cameras eval`` explains it).
+
 usage: python benchmarks/observability.py [--model ../shared/data/fox/sparse/0] [--refined OUT/sparse/0 ...]
 """
 
@@ -33,7 +36,9 @@ FOX = ROOT.parent / "shared" / "data" / "fox" / "sparse" / "0"
 
 
 def medians(errors: dict) -> dict:
-    return {k: round(errors[k]["median"], 5) for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px")}
+    out = {k: round(errors[k]["median"], 5) for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px")}
+    out["rotation_without_common_turn_deg"] = round(errors["common_rotation"]["rotation_deg_without_common"]["median"], 5)
+    return out
 
 
 def held(ref: pycolmap.Reconstruction, focal: float = 0.0, pp: float = 0.0) -> dict:
@@ -50,10 +55,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, default=FOX, help="the reference COLMAP model")
     ap.add_argument("--refined", type=Path, nargs="*", default=[], help="refined models to score")
+    ap.add_argument("--other-reference", type=Path, default=FOX.parents[1] / "reference_ngp",
+                    help="an independent pose set of the same capture (cameras only), compared with the model")
     a = ap.parse_args()
     ref, _ = load_model(a.model)
     out = {"model": str(a.model), "reference_reprojection_px": round(reprojection_errors(ref)["mean"], 5),
            "reference_intrinsics": {cid: pinhole_intrinsics(ref.camera(cid)) for cid in ref.cameras}}
+    if a.other_reference.is_dir():
+        e = pose_errors(load_model(a.other_reference, need_points=False)[0], ref)
+        c = e["common_rotation"]
+        out["other_reference"] = {"model": str(a.other_reference), "against_reference": medians(e),
+                                  "common_turn_deg": [round(v, 4) for v in c["deg"]],
+                                  "common_turn_makes_up_for_pp_px": [round(v, 2) for v in c["as_pp_px"]]}
     out["held"] = [held(ref, focal=f) for f in (0.003, 0.01, 0.03)] + [held(ref, pp=p) for p in (2.0, 5.0, 10.0)]
     free = bundle_adjust(ref, poses=True, focal=True, principal_point=True, distortion=True)
     out["free"] = {"reprojection_px": round(reprojection_errors(free)["mean"], 5),

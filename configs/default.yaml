@@ -46,7 +46,7 @@ cameras:
   polish_every: 0         # every N steps after the warm-up (and at the end): camera-only epochs, splats held; 0 = never
   polish_epochs: 3        # epochs (every image once) of each polish, rates decaying 10x
   polish_intrinsics: true # focal length and principal point move in the polish too
-  lm_iterations: 3        # at the end, Levenberg-Marquardt iterations on each image's pose, splats held; 0 = none
+  lm_iterations: 2        # at the end, Levenberg-Marquardt iterations on each image's pose, splats held; 0 = none
 
 optim:
   steps: 3000             # optimisation steps (> 0)

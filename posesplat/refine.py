@@ -342,13 +342,14 @@ class Refiner:
         self.polish_s += time.perf_counter() - t0
 
     @torch.no_grad()
-    def lm_poses(self) -> None:
-        """``cameras.lm_iterations`` Levenberg-Marquardt iterations on every free image's pose
+    def lm_poses(self, iterations: Optional[int] = None) -> None:
+        """``iterations`` (default ``cameras.lm_iterations``) Levenberg-Marquardt iterations on every free image's pose
         (:func:`posesplat.lm.levenberg_marquardt`), the splats, background, exposure and
         intrinsics held, at the working resolution. A pose the step would throw behind the scene
         (as :meth:`_behind_the_scene` tells) is a rejected step."""
         t0 = time.perf_counter()
         cams = self.cams
+        self.lm_costs = []  # the report tells the last one
         for index in range(len(self.scene)):
             if not bool(cams.pose_free[index, 0]):
                 continue
@@ -362,7 +363,8 @@ class Refiner:
                 _, _, img = self.render_view(index, 1)
                 return (img - target).reshape(-1)
 
-            x, before, after = levenberg_marquardt(residual, x0, iterations=self.cfg.cameras.lm_iterations)
+            n_it = self.cfg.cameras.lm_iterations if iterations is None else iterations
+            x, before, after = levenberg_marquardt(residual, x0, iterations=n_it)
             cams.pose_delta[index] = x
             self.lm_costs.append((before, after))
             if self.on_phase is not None:
@@ -477,6 +479,7 @@ class Refiner:
             "densifier": dens,
             "gen": self.gen.get_state(),
             "skipped": self.skipped, "warmup_eval": self.warmup_eval, "polish_s": self.polish_s,
+            "lm_s": self.lm_s,
         }
 
     def load_state_dict(self, st: dict) -> None:
@@ -503,6 +506,7 @@ class Refiner:
         self.step, self.elapsed, self.order = int(st["step"]), float(st["elapsed"]), list(st["order"])
         self.skipped, self.warmup_eval = list(st["skipped"]), st["warmup_eval"]
         self.polish_s = float(st.get("polish_s", 0.0))
+        self.lm_s = float(st.get("lm_s", 0.0))
 
     @torch.no_grad()
     def finish(self, train_s: float) -> RefineResult:

@@ -83,8 +83,8 @@ def test_camera_polish_of_poses_only_holds_the_intrinsics(tmp_path_factory):
 
 @pytest.mark.parametrize("stop_after", [14, 17])
 def test_a_resumed_run_with_camera_polish_ends_bit_for_bit_as_an_uninterrupted_one(tmp_path_factory, stop_after):
-    """Polishes at steps 11, 17, 23, 29 and the end; stopped after step 14, or right before the
-    polish of step 17, then resumed from the checkpoint's state."""
+    """Polishes at steps 11, 17, 23, 29 and the end (then the pose LM); stopped after step 14, or
+    right before the polish of step 17, then resumed from the checkpoint's state."""
     from posesplat.refine import Interrupted
 
     over = ["cameras.warmup=5", "cameras.polish_every=6", "cameras.polish_epochs=1", "optim.steps=30",
@@ -108,7 +108,7 @@ def test_a_resumed_run_with_camera_polish_ends_bit_for_bit_as_an_uninterrupted_o
     assert all(np.array_equal(whole.viewmats[k], resumed.viewmats[k]) for k in whole.viewmats)
     assert whole.intrinsics == resumed.intrinsics
     assert torch.equal(whole.splats.means, resumed.splats.means)
-    assert whole.report["time_s"]["camera_polish"] > 0
+    assert whole.report["time_s"]["camera_polish"] > 0 and whole.report["time_s"]["camera_lm"] > 0
 
 
 def test_pose_lm_moves_only_the_free_poses_and_brings_a_knocked_pose_back(tmp_path_factory, monkeypatch):
