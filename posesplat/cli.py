@@ -156,8 +156,9 @@ def _write_json(path: Path, obj) -> None:
 
 
 def _progress(cfg, quiet: bool):
+    """(per-step update, phase label, bar), all None when quiet."""
     if quiet or cfg.run.quiet:
-        return None, None
+        return None, None, None
     from tqdm import tqdm
 
     bar = tqdm(total=cfg.optim.steps, unit="step", dynamic_ncols=True, file=sys.stderr)
@@ -171,8 +172,7 @@ def _progress(cfg, quiet: bool):
     def phase(name, done, of):  # after the steps: the bar is full, its label counts on
         bar.set_description_str(f"{name} {done}/{of}")
 
-    update.phase = phase
-    return update, bar
+    return update, phase, bar
 
 
 def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False, rerun: bool = True,
@@ -204,7 +204,7 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
             stage, made = _staging(out)
         finally:
             signal.pthread_sigmask(signal.SIG_UNBLOCK, stops)
-        update, bar = _progress(cfg, quiet)
+        update, phase, bar = _progress(cfg, quiet)
         logger = None
         if (rerun and cfg.rerun.enabled) or rerun_live:
             from .viz import RerunLogger
@@ -214,7 +214,7 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
                                  live=rerun_live, reference=ref_rec)
         try:
             refiner = Refiner(scene, cfg, progress=update, on_step=logger.on_step if logger else None,
-                              on_phase=update.phase if update else None)
+                              on_phase=phase)
             ckpt, cfg_dict = checkpoint_path(out), to_dict(cfg)
             if resume:
                 refiner.load_state_dict(_load_checkpoint(ckpt, cfg_dict))

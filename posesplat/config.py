@@ -170,7 +170,7 @@ class CamerasConfig:
     polish_epochs: int = 3
     polish_intrinsics: bool = True  # the focal length and principal point move in those epochs too
     # after the last step (and the last polish): Levenberg-Marquardt iterations on each image's
-    # pose with the splats held (12 renders per iteration and image); 0 = none
+    # pose with the splats held (13 renders per iteration and image); 0 = none
     lm_iterations: int = 2
 
     def _check(self, c: _Checker) -> None:

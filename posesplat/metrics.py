@@ -147,7 +147,7 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
     size = scene_scale(cr)
     aligned = sim.apply(cp)
     per_image = {}
-    rot, trans, foc, pp, vecs = [], [], [], [], []
+    rot, trans, foc, pp, vecs, Ks = [], [], [], [], [], []
     for k, name in enumerate(names):
         Rp = pred.image(pid[k]).cam_from_world().rotation.matrix()
         Rr = ref.image(rid[k]).cam_from_world().rotation.matrix()
@@ -157,6 +157,7 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
         cam_p, cam_r = pred.image(pid[k]).camera, ref.image(rid[k]).camera
         Kp = np.array(pinhole_intrinsics(cam_p))
         Kr = np.array(pinhole_intrinsics(cam_r))
+        Ks.append(Kr)
         if (cam_p.width, cam_p.height) != (cam_r.width, cam_r.height):
             sx, sy = cam_r.width / cam_p.width, cam_r.height / cam_p.height
             Kp = Kp * np.array([sx, sy, sx, sy])
@@ -176,7 +177,7 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
         "translation_rel": _stats(trans),
         "focal_pct": _stats(foc),
         "pp_px": _stats(pp),
-        "common_rotation": _common_rotation(np.array(vecs), Kr),
+        "common_rotation": _common_rotation(np.array(vecs), np.array(Ks)),
         "per_image": per_image,
     }
 
@@ -191,12 +192,13 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
     return v * (2 * math.atan2(n, w) / n) if n > 1e-15 else 2 * v
 
 
-def _common_rotation(vecs: np.ndarray, K_ref) -> dict:
+def _common_rotation(vecs: np.ndarray, Ks: np.ndarray) -> dict:
     """The turn all cameras share in their own frames (module docstring), from per-image residual
-    rotation vectors [M,3] (radians, camera frame), and the rotation errors without it."""
+    rotation vectors [M,3] (radians, camera frame) and reference intrinsics [M,4], and the
+    rotation errors without it (pixels: at the images' median focal length)."""
     mean = vecs.mean(0)
     rest = np.degrees(np.linalg.norm(vecs - mean, axis=1))
-    fx, fy = float(K_ref[0]), float(K_ref[1])
+    fx, fy = (float(v) for v in np.median(Ks[:, :2], axis=0))
     # a turn b about the camera's y axis moves the image by fx tan b in x, a turn a about x by
     # -fy tan a in y: they make up for a principal point moved the other way
     pp_equiv = [-fx * math.tan(float(mean[1])), fy * math.tan(float(mean[0]))]

@@ -96,8 +96,8 @@ class Refiner:
     """Joint refinement of splats and cameras of one :class:`Scene` with one :class:`Config`.
 
     ``on_step(step, info)`` (optional) is called after every step with a dict of scalars; a
-    logger (e.g. Rerun) hooks in there. ``on_phase(name,
-    done, of)`` (optional) tells the progress of the work after the steps (the pose LM).
+    logger (e.g. Rerun) hooks in there. ``on_phase(name, done, of)`` (optional) tells the
+    progress of the work after the steps (the pose LM).
     """
 
     def __init__(self, scene: Scene, cfg: Config, *, on_step: Optional[Callable] = None,
@@ -342,14 +342,14 @@ class Refiner:
         self.polish_s += time.perf_counter() - t0
 
     @torch.no_grad()
-    def lm_poses(self, iterations: Optional[int] = None) -> None:
-        """``iterations`` (default ``cameras.lm_iterations``) Levenberg-Marquardt iterations on every free image's pose
+    def lm_poses(self) -> None:
+        """``cameras.lm_iterations`` Levenberg-Marquardt iterations on every free image's pose
         (:func:`posesplat.lm.levenberg_marquardt`), the splats, background, exposure and
         intrinsics held, at the working resolution. A pose the step would throw behind the scene
         (as :meth:`_behind_the_scene` tells) is a rejected step."""
         t0 = time.perf_counter()
         cams = self.cams
-        self.lm_costs = []  # the report tells the last one
+        self.lm_costs = []
         for index in range(len(self.scene)):
             if not bool(cams.pose_free[index, 0]):
                 continue
@@ -358,13 +358,13 @@ class Refiner:
 
             def residual(x: torch.Tensor):
                 cams.pose_delta[index] = x
-                if bool(self._behind_the_scene()[index]):
+                # only this image moves: test its camera alone, as _behind_the_scene would
+                if bool(self._front_share(cams.viewmat(index)[None])[0] < 0.5 * self.front0[index]):
                     return None
                 _, _, img = self.render_view(index, 1)
                 return (img - target).reshape(-1)
 
-            n_it = self.cfg.cameras.lm_iterations if iterations is None else iterations
-            x, before, after = levenberg_marquardt(residual, x0, iterations=n_it)
+            x, before, after = levenberg_marquardt(residual, x0, iterations=self.cfg.cameras.lm_iterations)
             cams.pose_delta[index] = x
             self.lm_costs.append((before, after))
             if self.on_phase is not None:

@@ -626,13 +626,14 @@ def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
                 raise InputError(f_img, f"image {iid} ({name}) belongs to no frame of {f_frm.name}")
 
     # points
-    no_points = raw.point_ids is None or len(raw.point_ids) == 0
-    if no_points and need_points:
-        raise InputError(f_pts, "has no 3D points (the splats are initialised from them)")
-    uniq, counts = np.unique(raw.point_ids if not no_points else np.zeros(0, np.int64), return_counts=True)
+    if raw.point_ids is None or len(raw.point_ids) == 0:
+        if need_points:
+            raise InputError(f_pts, "has no 3D points (the splats are initialised from them)")
+        raw.point_ids, raw.point_xyz = np.zeros(0, np.int64), np.zeros((0, 3))
+    uniq, counts = np.unique(raw.point_ids, return_counts=True)
     if np.any(counts > 1):
         raise InputError(f_pts, f"point id {int(uniq[counts > 1][0])} appears twice")
-    bad = ~np.all(np.isfinite(raw.point_xyz), axis=1) if not no_points else np.zeros(0, bool)
+    bad = ~np.all(np.isfinite(raw.point_xyz), axis=1)
     if np.any(bad):
         raise InputError(f_pts, f"NaN or inf in the position of point {int(raw.point_ids[np.argmax(bad)])}")
     if len(raw.track_images):
