@@ -7,3 +7,4 @@ cameras:
   # camera-only epochs every 300 steps: on fox (exact intrinsics, poses 1 deg off) the median
   # rotation error after 3000 steps is 0.183 deg instead of 0.208, for ~35 % more time
   polish_every: 300
+  warmup: 300   # what the figures above were measured with

@@ -273,7 +273,10 @@ def _summary(errors: dict) -> dict:
 def _print_comparison(report: dict) -> None:
     ref = report.get("against_reference")
     ph = report["photometric"]
-    lines = [f"PSNR {ph['before']['psnr']:.2f} dB (input cameras) -> {ph['after']['psnr']:.2f} dB (refined)"]
+    # the fair pair renders the same final splats; the warm-up figure is what the input cameras got
+    # from splats trained only that far
+    lines = [f"PSNR on the final splats {ph['input_cameras_final_splats']['psnr']:.2f} dB (input cameras) -> "
+             f"{ph['after']['psnr']:.2f} dB (refined); after the warm-up {ph['before']['psnr']:.2f} dB"]
     rp = report["reprojection_px"]
     lines.append(f"track reprojection error {rp['before']['mean']:.3f} px -> {rp['after']['mean']:.3f} px "
                  f"(points re-fitted to the cameras: {rp['before_retriangulated']['mean']:.3f} px -> "

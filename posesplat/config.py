@@ -156,7 +156,7 @@ class CamerasConfig:
     tie_fx_fy: bool = False
     fixed_images: list[str] = field(default_factory=list)  # image names held fixed
     fixed_cameras: list[int] = field(default_factory=list)  # COLMAP camera ids held fixed
-    warmup: int = 300  # splat-only steps before the cameras move
+    warmup: int = 50  # splat-only steps before the cameras move (longer: the splats absorb the camera errors)
     lr_pose: float = 0.05  # Adam step; with condition=true, in pixels of point motion
     lr_focal: float = 0.1
     lr_pp: float = 0.3

@@ -61,7 +61,7 @@ def test_defaults():
     assert cfg.splats.lr_shN == 1.25e-4 and cfg.splats.max_gaussians == 150000
     assert cfg.cameras.poses and cfg.cameras.focal and cfg.cameras.principal_point
     assert not cfg.cameras.tie_fx_fy and cfg.cameras.fixed_images == [] and cfg.cameras.fixed_cameras == []
-    assert cfg.cameras.warmup == 300 and cfg.cameras.lr_decay == 0.1 and cfg.cameras.condition
+    assert cfg.cameras.warmup == 50 and cfg.cameras.lr_decay == 0.1 and cfg.cameras.condition
     assert cfg.optim.steps == 3000 and cfg.optim.coarse_to_fine == [2, 1]
     assert cfg.optim.l1_weight == 0.8 and cfg.optim.ssim_weight == 0.2
     assert cfg.run.log_every == 50 and cfg.rerun.enabled and cfg.rerun.image_max_px == 256
@@ -344,13 +344,14 @@ def test_fox_experiment_loads_and_resolves_paths():
     n = exp.noise[0]
     assert (n.rot_deg, n.trans, n.focal, n.pp) == (1.0, 0.01, 0.03, 10.0)
     assert exp.seeds == [0, 1, 2]
-    assert [v.name for v in exp.variants] == ["default", "poses-only", "held-centres"]
+    assert [v.name for v in exp.variants] == ["default", "poses-only", "held-centres", "late-cameras"]
     assert exp.variant_config("default") == load_config(CONFIGS / "default.yaml")
     po = exp.variant_config("poses-only")
     ref = load_config(CONFIGS / "poses-only.yaml")
     assert po.cameras == ref.cameras
     held = exp.variant_config("held-centres")
     assert (held.splats.lr_means, held.cameras.warmup) == (0.0, 50)
+    assert exp.variant_config("late-cameras").cameras.warmup == 300
     # the same file loads identically from another working directory
     cwd = os.getcwd()
     try:

@@ -152,6 +152,32 @@ def test_undistort_known_point(fox):
     np.testing.assert_allclose(sample[0, 0] + 0.5, u_d, atol=0.03)  # bilinear interpolation of the map
 
 
+def test_undistorting_with_wrong_intrinsics_still_gives_the_true_pinhole_camera(fox):
+    """Refinement fits a pinhole camera to photos undistorted with the input's (wrong) fx, fy, cx, cy
+    and writes it back with the distortion kept: that pinhole camera must be the true one. Fox's
+    OPENCV camera as the truth, the input 3 % long and (-5.5, 8.4) px off; the best pinhole fit of
+    the undistorted pixels' true rays is within 0.05 % and 0.2 px of the truth (measured: 0.01 %,
+    0.07 px; 0.16 px RMS left over)."""
+    import dataclasses
+
+    from posesplat.scene import _undistort_maps
+
+    true = fox.cameras[1]
+    wrong = dataclasses.replace(true, fx=true.fx * 1.03, fy=true.fy * 1.03, cx=true.cx - 5.45, cy=true.cy + 8.38)
+    m1, m2 = _undistort_maps(wrong)
+    v, u = np.mgrid[0:true.height:17, 0:true.width:13]
+    photo = np.stack([m1[v, u].ravel() + 0.5, m2[v, u].ravel() + 0.5], 1)  # COLMAP pixel coords
+    inside = (photo[:, 0] > 0) & (photo[:, 0] < true.width) & (photo[:, 1] > 0) & (photo[:, 1] < true.height)
+    rays = np.asarray(fox.reconstruction.camera(1).cam_from_img(photo[inside]))[:, :2]
+    pix = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], 1)[inside]
+    fx, cx = np.linalg.lstsq(np.stack([rays[:, 0], np.ones(len(rays))], 1), pix[:, 0], rcond=None)[0]
+    fy, cy = np.linalg.lstsq(np.stack([rays[:, 1], np.ones(len(rays))], 1), pix[:, 1], rcond=None)[0]
+    assert abs(fx / true.fx - 1) < 5e-4 and abs(fy / true.fy - 1) < 5e-4
+    assert abs(cx - true.cx) < 0.2 and abs(cy - true.cy) < 0.2
+    # and the wrong camera would be far off: the check can fail
+    assert abs(wrong.fx / fx - 1) > 0.02
+
+
 def test_undistorted_image_content(tmp_path, fox):
     rec = fox.reconstruction
     info = fox.images[3]
