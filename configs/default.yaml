@@ -37,7 +37,7 @@ cameras:
   fixed_images: []        # image names held fixed (e.g. [0001.jpg]); gauge anchors
   fixed_cameras: []       # COLMAP camera ids whose intrinsics are held fixed
   warmup: 50              # splat-only steps before the cameras move; a longer one lets the splats fit
-                          # the input's camera errors first (fox: focal 1.6-2.1 % left after 300, 1.2-1.4 % after 50)
+                          # the input's camera errors first (fox: focal 1.6-2.1 % left after 300, 0.95-1.4 % after 50)
   lr_pose: 0.05           # Adam steps; with `condition`, in pixels a step moves the points
   lr_focal: 0.1
   lr_pp: 0.3

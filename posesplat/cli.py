@@ -273,8 +273,8 @@ def _summary(errors: dict) -> dict:
 def _print_comparison(report: dict) -> None:
     ref = report.get("against_reference")
     ph = report["photometric"]
-    # the fair pair renders the same final splats; the warm-up figure is what the input cameras got
-    # from splats trained only that far
+    # first the same final splats through both sets of cameras (fitted to the refined ones, so the
+    # input's figure is pessimistic), then the input cameras on splats trained only for the warm-up
     lines = [f"PSNR on the final splats {ph['input_cameras_final_splats']['psnr']:.2f} dB (input cameras) -> "
              f"{ph['after']['psnr']:.2f} dB (refined); after the warm-up {ph['before']['psnr']:.2f} dB"]
     rp = report["reprojection_px"]
