@@ -358,8 +358,7 @@ class Refiner:
 
             def residual(x: torch.Tensor):
                 cams.pose_delta[index] = x
-                # only this image moves: test its camera alone, as _behind_the_scene would
-                if bool(self._front_share(cams.viewmat(index)[None])[0] < 0.5 * self.front0[index]):
+                if bool(self._behind_the_scene(index)[0]):  # only this image moves: test it alone
                     return None
                 _, _, img = self.render_view(index, 1)
                 return (img - target).reshape(-1)
@@ -380,10 +379,15 @@ class Refiner:
             raise NumericalError(f"{why} at step {step} on image {name} (10 of the last 20 steps rejected)")
 
     @torch.no_grad()
-    def _behind_the_scene(self) -> torch.Tensor:
-        """[N] bool: images whose camera now sees less than half the share of the sparse points in
-        front of it that its input camera saw (a pose step threw it through or behind the scene)."""
-        return self._front_share(self.cams.viewmats()) < 0.5 * self.front0
+    def _behind_the_scene(self, index: Optional[int] = None) -> torch.Tensor:
+        """[N] bool (or [1] for image ``index`` alone): images whose camera now sees less than half
+        the share of the sparse points in front of it that its input camera saw (a pose step threw
+        it through or behind the scene)."""
+        if index is None:
+            V, front0 = self.cams.viewmats(), self.front0
+        else:
+            V, front0 = self.cams.viewmat(index)[None], self.front0[index:index + 1]
+        return self._front_share(V) < 0.5 * front0
 
     def _front_share(self, V: torch.Tensor) -> torch.Tensor:
         z = torch.einsum("pk,nk->np", self.probe, V[:, 2, :3]) + V[:, 2, 3:]  # [N, P] depths
