@@ -38,6 +38,8 @@ cameras:
   fixed_cameras: []       # COLMAP camera ids whose intrinsics are held fixed
   warmup: 50              # splat-only steps before the cameras move; a longer one lets the splats fit
                           # the input's camera errors first (fox: focal 1.6-2.1 % left after 300, 0.95-1.4 % after 50)
+  lone_camera_warmup: 300 # the intrinsics of a camera seen by one image only move from this step
+                          # (or from `warmup`, if later): only the splats hold such a focal length
   lr_pose: 0.05           # Adam steps; with `condition`, in pixels a step moves the points
   lr_focal: 0.1
   lr_pp: 0.3

@@ -14,6 +14,7 @@ splats:
 
 cameras:
   warmup: 20
+  lone_camera_warmup: 40   # the default's 300 is past this run's end
 
 optim:
   steps: 80

@@ -157,6 +157,9 @@ class CamerasConfig:
     fixed_images: list[str] = field(default_factory=list)  # image names held fixed
     fixed_cameras: list[int] = field(default_factory=list)  # COLMAP camera ids held fixed
     warmup: int = 50  # splat-only steps before the cameras move (longer: the splats absorb the camera errors)
+    # a camera seen by one image only: its intrinsics wait this long (the poses do not), since
+    # nothing but the splats holds such a focal length, and young splats let it drift with the depth
+    lone_camera_warmup: int = 300
     lr_pose: float = 0.05  # Adam step; with condition=true, in pixels of point motion
     lr_focal: float = 0.1
     lr_pp: float = 0.3
@@ -183,6 +186,7 @@ class CamerasConfig:
                 c.fail(f"fixed_cameras[{i}]", f"must be a COLMAP camera id >= 1, got {cam}")
         c.unique("fixed_cameras")
         c.at_least("warmup", 0)
+        c.at_least("lone_camera_warmup", 0)
         c.between("intrinsics_momentum", 0.0, 0.9999)
         for name in ("lr_pose", "lr_focal", "lr_pp"):
             c.at_least(name, 0.0)

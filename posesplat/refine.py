@@ -126,6 +126,8 @@ class Refiner:
             learn_pp=cfg.cameras.principal_point,
             fixed_images=[names[n] for n in cfg.cameras.fixed_images],
             fixed_cameras=[cam_rows[c] for c in cfg.cameras.fixed_cameras])
+        # [C] cameras seen by one image only: their intrinsics wait for cameras.lone_camera_warmup
+        self.lone_cameras = torch.bincount(self.cams.camera_index, minlength=self.cams.num_cameras) == 1
         V0 = scene.viewmats()
         self.probe = xyz[:: max(1, len(xyz) // 2000)].double()  # points that tell front from behind
         self.front0 = self._front_share(V0)
@@ -283,8 +285,14 @@ class Refiner:
         return info
 
     def _step_cameras(self, opt: torch.optim.Optimizer, step: int) -> bool:
-        """One camera optimiser step; images it throws behind the scene are put back (False)."""
+        """One camera optimiser step; images it throws behind the scene are put back (False). The
+        intrinsics of cameras seen by one image hold still before ``cameras.lone_camera_warmup``."""
         before = self.cams.pose_delta.detach().clone()
+        if step < self.cfg.cameras.lone_camera_warmup and bool(self.lone_cameras.any()):
+            # no gradient and no Adam state yet: those rows do not move at all
+            for p in (self.cams.log_focal_delta, self.cams.pp_delta):
+                if p.grad is not None:
+                    p.grad[self.lone_cameras] = 0
         opt.step()  # momentum moves every image, not only this one: check them all
         behind = self._behind_the_scene()
         if not behind.any():

@@ -154,3 +154,46 @@ def test_pose_lm_runs_once_after_the_loop_and_lands_in_the_report(tmp_path_facto
                                            "rerun.enabled=false"])
     monkeypatch.setattr(off, "lm_poses", lambda: calls.append("off"))
     assert off.run().report["pose_lm"]["images"] == 0 and calls == [6]
+
+
+def _demo_with_a_lone_camera(tmp_path_factory):
+    """The demo model (text) with its first image moved onto a camera of its own (id 2)."""
+    import pycolmap
+
+    demo = _demo_dir(tmp_path_factory)
+    out = tmp_path_factory.mktemp("lone") / "sparse"
+    out.mkdir()
+    pycolmap.Reconstruction(str(demo / "sparse" / "0")).write_text(str(out))
+    for name in ("rigs.txt", "frames.txt"):  # pycolmap makes one rig per camera when they are absent
+        (out / name).unlink(missing_ok=True)
+    cams = (out / "cameras.txt").read_text().splitlines()
+    (out / "cameras.txt").write_text("\n".join(cams + ["2" + cams[-1][1:]]) + "\n")
+    lines = (out / "images.txt").read_text().splitlines()
+    first = next(k for k, line in enumerate(lines) if not line.startswith("#"))
+    tok = lines[first].split()
+    tok[8] = "2"  # IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME
+    lines[first] = " ".join(tok)
+    (out / "images.txt").write_text("\n".join(lines) + "\n")
+    return Scene.load(out, demo / "images", downscale=2)
+
+
+def test_a_camera_seen_by_one_image_keeps_its_intrinsics_until_the_lone_warmup(tmp_path_factory):
+    scene = _demo_with_a_lone_camera(tmp_path_factory)
+    assert sorted(scene.cameras) == [1, 2] and scene.images[0].camera_id == 2
+    cfg = apply_overrides(load_config(None), ["data.downscale=2", "optim.threads=1", "splats.densify_from=1000",
+                                              "splats.densify_until=1000", "optim.coarse_to_fine=[1]",
+                                              "cameras.warmup=0", "cameras.lone_camera_warmup=6"])
+    r = Refiner(scene, cfg)
+    lone, shared = r.cams.camera_ids.index(2), r.cams.camera_ids.index(1)
+    assert r.lone_cameras.tolist() == [k == lone for k in range(2)]
+    K0 = r.cams.camera_intrinsics().detach().clone()
+    pose0 = r.cams.pose_delta[0].detach().clone()
+    for step in range(6):  # image 0 (the lone camera's) is visited: its gradient is not zero
+        r.train_step(step, step % 2 * 5)
+    K = r.cams.camera_intrinsics().detach()
+    assert torch.equal(K[lone], K0[lone]), "the lone camera's intrinsics moved during its warm-up"
+    assert not torch.equal(K[shared], K0[shared]), "the shared camera's intrinsics stayed"
+    assert not torch.equal(r.cams.pose_delta[0].detach(), pose0), "the lone camera's image did not move"
+    for step in range(6, 8):
+        r.train_step(step, 0)
+    assert not torch.equal(r.cams.camera_intrinsics().detach()[lone], K0[lone]), "held after its warm-up"
