@@ -18,13 +18,13 @@ import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
 import pycolmap
 import pytest
 
+from colmap_text import edit_data_line
 from posesplat.demo import make_demo
 
 # A run that finishes in a few seconds (used for the one case that needs a finished run).
@@ -94,15 +94,6 @@ def patch(path: Path, offset: int, fmt: str, *values) -> None:
 def truncate(path: Path, frac: float = 0.5) -> None:
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * frac)])
-
-
-def edit_data_line(path: Path, k: int, fn: Callable[[list], list]) -> None:
-    """Rewrite the k-th data (non-comment) line of a COLMAP text file: tokens -> tokens."""
-    lines = path.read_text().splitlines()
-    data = [i for i, line in enumerate(lines) if line.strip() and not line.startswith("#")]
-    i = data[k]
-    lines[i] = " ".join(fn(lines[i].split()))
-    path.write_text("\n".join(lines) + "\n")
 
 
 def cut_text_at_line(path: Path, k: int, keep_tokens: int) -> None:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from colmap_text import edit_data_line
 from posesplat.config import apply_overrides, load_config
 from posesplat.demo import make_demo
 from posesplat.refine import Refiner
@@ -168,12 +169,8 @@ def _demo_with_a_lone_camera(tmp_path_factory):
         (out / name).unlink(missing_ok=True)
     cams = (out / "cameras.txt").read_text().splitlines()
     (out / "cameras.txt").write_text("\n".join(cams + ["2" + cams[-1][1:]]) + "\n")
-    lines = (out / "images.txt").read_text().splitlines()
-    first = next(k for k, line in enumerate(lines) if not line.startswith("#"))
-    tok = lines[first].split()
-    tok[8] = "2"  # IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME
-    lines[first] = " ".join(tok)
-    (out / "images.txt").write_text("\n".join(lines) + "\n")
+    # the first image's line: IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME
+    edit_data_line(out / "images.txt", 0, lambda t: t[:8] + ["2"] + t[9:])
     return Scene.load(out, demo / "images", downscale=2)
 
 
