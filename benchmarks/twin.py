@@ -5,8 +5,9 @@ Against a real SfM reference, a camera-recovery benchmark cannot tell the method
 reference's. The twin removes the second: it takes a ``refine-cameras`` output (``sparse/0`` and
 ``splats.ply``), renders every image from those splats with those cameras at full resolution, and
 writes them beside a copy of the model whose cameras are PINHOLE (the output's fx, fy, cx, cy; no
-distortion), its points3D and tracks unchanged. Perturb the twin's model, refine it, and score it
-against the twin's model: the errors are then the method's alone.
+distortion), its keypoints undistorted to match, its points3D and tracks unchanged. Perturb the
+twin's model, refine it, and score it against the twin's model: the errors are then the method's
+alone.
 
 usage: python benchmarks/twin.py RUN_OUTPUT OUT [--background R G B]
 e.g.   refine-cameras ../shared/data/fox/sparse/0 --images ../shared/data/fox/images --out /tmp/fox-run
@@ -38,9 +39,16 @@ from posesplat.scene import image_pose, load_model, pinhole_intrinsics
 
 
 def pinhole_copy(rec: pycolmap.Reconstruction) -> None:
-    """Replace every camera of ``rec`` in place by the PINHOLE camera with its fx, fy, cx, cy."""
+    """Replace every camera of ``rec`` in place by the PINHOLE camera with its fx, fy, cx, cy; the
+    keypoints move with it (undistorted), so the tracks fit the twin's cameras as they fit the input's."""
     for cid, cam in list(rec.cameras.items()):
         fx, fy, cx, cy = pinhole_intrinsics(cam)
+        for im in rec.images.values():
+            if im.camera_id != cid or len(im.points2D) == 0:
+                continue
+            ray = cam.cam_from_img(np.array([p.xy for p in im.points2D], dtype=np.float64))
+            for p, (x, y) in zip(im.points2D, ray):
+                p.xy = np.array([fx * x + cx, fy * y + cy])
         cam.model = pycolmap.CameraModelId.PINHOLE
         cam.params = np.array([fx, fy, cx, cy], dtype=np.float64)
         rec.cameras[cid] = cam

@@ -1,5 +1,6 @@
 """benchmarks/twin.py renders a run's splats with its cameras: on the demo's true splats and
-cameras (a SIMPLE_RADIAL camera with k = 0) it gives back the demo's own photos."""
+cameras (given as a SIMPLE_RADIAL camera) it gives back the demo's own photos, and the keypoints
+follow the distortion that the twin drops."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from posesplat.gaussians import Splats, rgb_to_sh0, save_ply
 from posesplat.scene import image_pose, load_model
 
 ROOT = Path(__file__).resolve().parents[1]
+K1 = 0.05  # radial distortion of the run's camera: the twin's photos are pinhole all the same
 
 
 def _module():
@@ -29,13 +31,13 @@ def _module():
 
 
 def _run_folder(demo: Path, run: Path) -> None:
-    """A refine-cameras-like output: the demo's true model (camera as SIMPLE_RADIAL, k = 0) and
+    """A refine-cameras-like output: the demo's true model (camera as SIMPLE_RADIAL with k = K1) and
     its ground-truth splats as a degree-0 PLY."""
     rec, _ = load_model(demo / "reference" / "0")
     for cid, cam in list(rec.cameras.items()):
         fx, _, cx, cy = cam.params
         cam.model = pycolmap.CameraModelId.SIMPLE_RADIAL
-        cam.params = np.array([fx, cx, cy, 0.0])
+        cam.params = np.array([fx, cx, cy, K1])
         rec.cameras[cid] = cam
     (run / "sparse" / "0").mkdir(parents=True)
     rec.write_binary(str(run / "sparse" / "0"))
@@ -63,6 +65,17 @@ def test_twin_renders_the_demo_photos(tmp_path):
         assert got.shape == want.shape
         assert np.abs(got - want).max() <= 1, im.name  # 8-bit rounding of two float paths
     assert len(rec.points3D) == len(ref.points3D)
+    run, _ = load_model(tmp_path / "run" / "sparse" / "0")
+    (dist,) = run.cameras.values()
+    fx, fy, cx, cy = TRUE_K
+    moved = 0.0
+    for iid, im in rec.images.items():
+        xy = np.array([p.xy for p in im.points2D])
+        back = dist.img_from_cam(np.stack([(xy[:, 0] - cx) / fx, (xy[:, 1] - cy) / fy, np.ones(len(xy))], 1))
+        orig = np.array([p.xy for p in run.images[iid].points2D])
+        np.testing.assert_allclose(back, orig, atol=1e-6)  # distorted again: the run's keypoints
+        moved = max(moved, float(np.abs(xy - orig).max()))
+    assert moved > 1.0  # k = 0.05 moves the corner keypoints by pixels: the test sees a no-op
 
 
 def test_twin_refuses_an_existing_folder(tmp_path):
