@@ -120,6 +120,9 @@ class SplatsConfig:
     learn_background: bool = True  # a learned constant colour behind the splats
     lr_means: float = 1.6e-4
     hold_means_until: int = 0  # splat centres stay where they are (the SfM points) before this step
+    # steps at which the splats start again from the SfM points (cameras, background, exposure kept):
+    # splats grown on the input's camera errors lock part of them in; fresh ones let the cameras go on
+    restart_at: list[int] = field(default_factory=list)
     lr_scales: float = 5e-3
     lr_quats: float = 1e-3
     lr_opacity: float = 5e-2
@@ -144,6 +147,11 @@ class SplatsConfig:
         c.greater("max_gaussians", 0)
         c.at_least("opacity_reset_every", 0)
         c.at_least("hold_means_until", 0)
+        prev = 0
+        for i, step in enumerate(self.restart_at):
+            if step <= prev:
+                c.fail(f"restart_at[{i}]", f"must be strictly increasing steps > 0, got {self.restart_at}")
+            prev = step
         for name in ("lr_means", "lr_scales", "lr_quats", "lr_opacity", "lr_sh0", "lr_shN"):
             c.at_least(name, 0.0)
 
@@ -305,6 +313,10 @@ class Config:
         for f in dataclasses.fields(self):
             section = getattr(self, f.name)
             section._check(_Checker(section, f.name, source))
+        late = [s for s in self.splats.restart_at if s >= self.optim.steps]
+        if late:
+            _Checker(self.splats, "splats", source).fail(
+                "restart_at", f"must be steps before optim.steps={self.optim.steps}, got {late[0]}")
         return self
 
     def downscale_at(self, step: int) -> float:

@@ -110,8 +110,8 @@ class Refiner:
         set_num_threads(threads)
         torch.set_num_threads(1)  # torch's ops here are small; its threads would only compete
         xyz, rgb = points3d(scene)
-        self.splats = Splats.from_points(xyz, rgb, sh_degree=cfg.splats.sh_degree,
-                                         init_opacity=cfg.splats.init_opacity, knn=cfg.splats.knn)
+        self.seed_points = (xyz, rgb)  # [P,3] each: what the splats start from (and restart from)
+        self.splats = self._seed_splats()
         names = {im.name: im.index for im in scene.images}
         missing = [n for n in cfg.cameras.fixed_images if n not in names]
         if missing:
@@ -179,6 +179,18 @@ class Refiner:
         self.polish_s = 0.0  # seconds in camera-only polish epochs
         self.lm_s = 0.0  # seconds in the final Levenberg-Marquardt pose steps
         self.lm_costs: list[tuple[float, float]] = []  # per image: mean Huber loss before, after
+
+    def _seed_splats(self) -> Splats:
+        s = self.cfg.splats
+        return Splats.from_points(*self.seed_points, sh_degree=s.sh_degree, init_opacity=s.init_opacity, knn=s.knn)
+
+    def restart_splats(self) -> None:
+        """Splats seeded afresh from the SfM points, with a fresh optimiser and densification
+        statistics; the cameras, their optimiser, the background and the exposure are kept."""
+        self.splats = self._seed_splats()
+        self.opt = self._splat_optimizer()
+        if isinstance(self.densifier, Densifier):
+            self.densifier.reset_stats(len(self.splats))
 
     def _splat_optimizer(self) -> torch.optim.Adam:
         s = self.cfg.splats
@@ -440,6 +452,8 @@ class Refiner:
             step = self.step
             if step == cfg.cameras.warmup and self.warmup_eval is None:
                 self.warmup_eval = self.evaluate(refined=False)
+            if step in cfg.splats.restart_at:  # at the step's start: a checkpoint of step S resumes before it
+                self.restart_splats()
             if self._polish_due(step):
                 self.polish_cameras(step)
             if not self.order:

@@ -194,3 +194,59 @@ def test_a_camera_seen_by_one_image_keeps_its_intrinsics_until_the_lone_warmup(t
     for step in range(6, 8):
         r.train_step(step, 0)
     assert not torch.equal(r.cams.camera_intrinsics().detach()[lone], K0[lone]), "held after its warm-up"
+
+
+def test_restart_at_seeds_the_splats_afresh_and_keeps_the_cameras(tmp_path_factory):
+    over = ["cameras.warmup=0", "splats.restart_at=[6]", "optim.steps=9", "rerun.enabled=false",
+            "cameras.lm_iterations=0"]
+    r = _demo_refiner(tmp_path_factory, over)
+    seed = {k: v.detach().clone() for k, v in r.splats.params().items()}
+    snap = lambda: ({k: v.detach().clone() for k, v in r.splats.params().items()},
+                    [p.detach().clone() for p in r.cams.parameters()], r.background.detach().clone())
+    calls = []
+    restart = r.restart_splats
+
+    def watched():
+        before = snap()
+        restart()
+        calls.append((r.step, before, snap()))
+
+    r.restart_splats = watched
+    r.run()
+    assert [step for step, *_ in calls] == [6], "one restart, at the start of step 6"
+    (splats0, cams0, bg0), (splats1, cams1, bg1) = calls[0][1], calls[0][2]
+    assert not torch.equal(splats0["means"], seed["means"]), "nothing trained before the restart"
+    assert all(torch.equal(splats1[k], seed[k]) for k in seed), "the restart did not give the seeds"
+    assert all(torch.equal(a, b) for a, b in zip(cams0, cams1)), "the restart moved a camera"
+    assert torch.equal(bg0, bg1), "the restart reset the background"
+    assert not torch.equal(bg0, torch.zeros(3)), "the background had not trained: the test sees nothing"
+    assert r.opt.state[r.splats.means]["step"] == 3, "the splat optimiser was not fresh"
+    assert all(not torch.equal(p.detach(), q) for p, q in zip(r.cams.parameters(), cams1)), \
+        "the cameras did not go on after the restart"
+
+
+@pytest.mark.parametrize("stop_after", [5, 6])
+def test_a_resumed_run_across_a_restart_ends_bit_for_bit_as_an_uninterrupted_one(tmp_path_factory, stop_after):
+    """Restart at step 6; stopped before it (after step 5: the checkpoint's step is the restart's)
+    or after it, then resumed from the checkpoint's state."""
+    from posesplat.refine import Interrupted
+
+    over = ["cameras.warmup=2", "splats.restart_at=[6]", "optim.steps=12", "rerun.enabled=false",
+            "cameras.lm_iterations=0"]
+    whole = _demo_refiner(tmp_path_factory, over).run()
+    first = _demo_refiner(tmp_path_factory, over)
+    saved = {}
+
+    def stop(r, info):
+        if info["step"] + 1 == stop_after:
+            r.request_stop()
+
+    first.on_step = stop
+    with pytest.raises(Interrupted):
+        first.run(checkpoint=lambda r: saved.update(state=r.state_dict()))
+    second = _demo_refiner(tmp_path_factory, over)
+    second.load_state_dict(saved["state"])
+    resumed = second.run()
+    assert all(np.array_equal(whole.viewmats[k], resumed.viewmats[k]) for k in whole.viewmats)
+    assert whole.intrinsics == resumed.intrinsics
+    assert torch.equal(whole.splats.means, resumed.splats.means)
