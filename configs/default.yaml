@@ -23,8 +23,9 @@ splats:
   learn_background: true  # a learned constant colour behind the splats (sky, walls beyond the points)
   lr_means: 1.6e-4        # learning rates (>= 0)
   hold_means_until: 0     # splat centres held (lr 0) before this step: the cameras move against the SfM geometry
-  restart_at: []          # steps at which the splats start again from the SfM points, cameras kept
-                          # (e.g. [500, 1000]: splats grown on camera errors lock part of them in)
+  restart_at: [500, 1000] # steps at which the splats start again from the SfM points, cameras kept:
+                          # splats grown on camera errors lock part of them in (fox: focal 0.3-0.6 %
+                          # left with restarts, 0.95-1.4 % without); [] = never; steps past the end are ignored
   lr_scales: 5.0e-3
   lr_quats: 1.0e-3
   lr_opacity: 5.0e-2

@@ -8,3 +8,6 @@ cameras:
   # rotation error after 3000 steps is 0.183 deg instead of 0.208, for ~35 % more time
   polish_every: 300
   warmup: 300   # what the figures above were measured with
+
+splats:
+  restart_at: []  # the figures above were measured without the default's restarts

@@ -31,11 +31,12 @@ from .errors import InputError
 
 SUBCOMMANDS = ("perturb", "eval", "experiment", "view")
 
-# The demo scene is small (240x180 photos): render it at full size, in fewer steps.
+# The demo scene is small (240x180 photos): render it at full size, in fewer steps. No splat
+# restarts: its 2,000 seed points need the whole run (restarts at 300 and 450: 27.0 dB, not 32.0).
 DEMO_OVERRIDES = [
     "data.downscale=1", "optim.steps=900", "optim.coarse_to_fine=[2,1]", "cameras.warmup=150",
     "splats.sh_degree=1", "splats.densify_from=100", "splats.densify_until=600",
-    "splats.max_gaussians=40000", "run.checkpoint_every=0",
+    "splats.max_gaussians=40000", "splats.restart_at=[]", "run.checkpoint_every=0",
 ]
 
 

@@ -122,7 +122,8 @@ class SplatsConfig:
     hold_means_until: int = 0  # splat centres stay where they are (the SfM points) before this step
     # steps at which the splats start again from the SfM points (cameras, background, exposure kept):
     # splats grown on the input's camera errors lock part of them in; fresh ones let the cameras go on
-    restart_at: list[int] = field(default_factory=list)
+    # (steps at or after optim.steps are ignored, as densify_until past the end is)
+    restart_at: list[int] = field(default_factory=lambda: [500, 1000])
     lr_scales: float = 5e-3
     lr_quats: float = 1e-3
     lr_opacity: float = 5e-2
@@ -313,10 +314,6 @@ class Config:
         for f in dataclasses.fields(self):
             section = getattr(self, f.name)
             section._check(_Checker(section, f.name, source))
-        late = [s for s in self.splats.restart_at if s >= self.optim.steps]
-        if late:
-            _Checker(self.splats, "splats", source).fail(
-                "restart_at", f"must be steps before optim.steps={self.optim.steps}, got {late[0]}")
         return self
 
     def downscale_at(self, step: int) -> float:

@@ -63,7 +63,7 @@ def test_defaults():
     assert not cfg.cameras.tie_fx_fy and cfg.cameras.fixed_images == [] and cfg.cameras.fixed_cameras == []
     assert cfg.cameras.warmup == 50 and cfg.cameras.lr_decay == 0.1 and cfg.cameras.condition
     assert cfg.cameras.lone_camera_warmup == 300
-    assert cfg.splats.restart_at == []
+    assert cfg.splats.restart_at == [500, 1000]
     assert cfg.optim.steps == 3000 and cfg.optim.coarse_to_fine == [2, 1]
     assert cfg.optim.l1_weight == 0.8 and cfg.optim.ssim_weight == 0.2
     assert cfg.run.log_every == 50 and cfg.rerun.enabled and cfg.rerun.image_max_px == 256
@@ -207,7 +207,6 @@ def test_missing_file_and_bad_yaml(tmp_path):
         ("cameras:\n  lone_camera_warmup: -2\n", "cameras.lone_camera_warmup"),
         ("splats:\n  restart_at: [500, 500]\n", "splats.restart_at[1]"),
         ("splats:\n  restart_at: [0]\n", "splats.restart_at[0]"),
-        ("splats:\n  restart_at: [500, 3000]\n", "splats.restart_at"),
         ("cameras:\n  fixed_cameras: [0]\n", "cameras.fixed_cameras[0]"),
         ("cameras:\n  fixed_images: [a.jpg, a.jpg]\n", "cameras.fixed_images"),
         ("rerun:\n  every: 0\n", "rerun.every"),
