@@ -2,26 +2,22 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 import torch
 
+from benchmark_scripts import load_benchmark
 from posesplat.cameras import CameraParams
 from posesplat.demo import make_demo
 from posesplat.metrics import pose_errors
 from posesplat.scene import Scene, load_model
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("convergence", ROOT / "benchmarks" / "convergence.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("convergence")
 
 
 @pytest.fixture(scope="module")

@@ -82,16 +82,12 @@ def test_camera_polish_of_poses_only_holds_the_intrinsics(tmp_path_factory):
     assert not torch.equal(r.cams.viewmats().detach(), V)
 
 
-@pytest.mark.parametrize("stop_after", [14, 17])
-def test_a_resumed_run_with_camera_polish_ends_bit_for_bit_as_an_uninterrupted_one(tmp_path_factory, stop_after):
-    """Polishes at steps 11, 17, 23, 29 and the end (then the pose LM); stopped after step 14, or
-    right before the polish of step 17, then resumed from the checkpoint's state."""
+def _resumed_ends_as_whole(tmp_path_factory, over, stop_after):
+    """Run ``over`` whole; run it again stopped after step ``stop_after`` and resumed from the
+    checkpoint's state; assert both end with the same bits. Returns the whole run's result."""
     from posesplat.refine import Interrupted
 
-    over = ["cameras.warmup=5", "cameras.polish_every=6", "cameras.polish_epochs=1", "optim.steps=30",
-            "rerun.enabled=false"]
     whole = _demo_refiner(tmp_path_factory, over).run()
-
     first = _demo_refiner(tmp_path_factory, over)
     saved = {}
 
@@ -109,6 +105,16 @@ def test_a_resumed_run_with_camera_polish_ends_bit_for_bit_as_an_uninterrupted_o
     assert all(np.array_equal(whole.viewmats[k], resumed.viewmats[k]) for k in whole.viewmats)
     assert whole.intrinsics == resumed.intrinsics
     assert torch.equal(whole.splats.means, resumed.splats.means)
+    return whole
+
+
+@pytest.mark.parametrize("stop_after", [14, 17])
+def test_a_resumed_run_with_camera_polish_ends_bit_for_bit_as_an_uninterrupted_one(tmp_path_factory, stop_after):
+    """Polishes at steps 11, 17, 23, 29 and the end (then the pose LM); stopped after step 14, or
+    right before the polish of step 17, then resumed from the checkpoint's state."""
+    over = ["cameras.warmup=5", "cameras.polish_every=6", "cameras.polish_epochs=1", "optim.steps=30",
+            "rerun.enabled=false"]
+    whole = _resumed_ends_as_whole(tmp_path_factory, over, stop_after)
     assert whole.report["time_s"]["camera_polish"] > 0 and whole.report["time_s"]["camera_lm"] > 0
 
 
@@ -229,24 +235,6 @@ def test_restart_at_seeds_the_splats_afresh_and_keeps_the_cameras(tmp_path_facto
 def test_a_resumed_run_across_a_restart_ends_bit_for_bit_as_an_uninterrupted_one(tmp_path_factory, stop_after):
     """Restart at step 6; stopped before it (after step 5: the checkpoint's step is the restart's)
     or after it, then resumed from the checkpoint's state."""
-    from posesplat.refine import Interrupted
-
     over = ["cameras.warmup=2", "splats.restart_at=[6]", "optim.steps=12", "rerun.enabled=false",
             "cameras.lm_iterations=0"]
-    whole = _demo_refiner(tmp_path_factory, over).run()
-    first = _demo_refiner(tmp_path_factory, over)
-    saved = {}
-
-    def stop(r, info):
-        if info["step"] + 1 == stop_after:
-            r.request_stop()
-
-    first.on_step = stop
-    with pytest.raises(Interrupted):
-        first.run(checkpoint=lambda r: saved.update(state=r.state_dict()))
-    second = _demo_refiner(tmp_path_factory, over)
-    second.load_state_dict(saved["state"])
-    resumed = second.run()
-    assert all(np.array_equal(whole.viewmats[k], resumed.viewmats[k]) for k in whole.viewmats)
-    assert whole.intrinsics == resumed.intrinsics
-    assert torch.equal(whole.splats.means, resumed.splats.means)
+    _resumed_ends_as_whole(tmp_path_factory, over, stop_after)

@@ -3,24 +3,19 @@ through a similarity of the whole model, and finds none in independent per-image
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pycolmap
 import pytest
 
+from benchmark_scripts import load_benchmark
 from posesplat.demo import make_demo
 from posesplat.scene import image_pose, load_model, set_image_pose
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("rotation_field", ROOT / "benchmarks" / "rotation_field.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("rotation_field")
 
 
 @pytest.fixture(scope="module")

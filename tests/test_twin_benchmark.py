@@ -4,7 +4,6 @@ follow the distortion that the twin drops."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import shutil
 from pathlib import Path
@@ -15,19 +14,16 @@ import pycolmap
 import pytest
 import torch
 
+from benchmark_scripts import load_benchmark
 from posesplat.demo import TRUE_K, demo_splats, make_demo
 from posesplat.gaussians import Splats, rgb_to_sh0, save_ply
 from posesplat.scene import image_pose, load_model
 
-ROOT = Path(__file__).resolve().parents[1]
 K1 = 0.05  # radial distortion of the run's camera: the twin's photos are pinhole all the same
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("twin", ROOT / "benchmarks" / "twin.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("twin")
 
 
 def _run_folder(demo: Path, run: Path) -> None:
