@@ -17,20 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 import numpy as np
 
-from posesplat.metrics import align_sim3, camera_centers
+from posesplat.metrics import align_sim3, camera_centers, rotvec
 from posesplat.scene import load_model
-
-
-def rotvec(R: np.ndarray) -> np.ndarray:
-    """[3] rotation vector (radians) of a 3x3 rotation (angles below 180 degrees)."""
-    w = math.sqrt(max(0.0, 1.0 + np.trace(R))) / 2
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (4 * max(w, 1e-12))
-    n = float(np.linalg.norm(v))
-    return v * (2 * math.atan2(n, w) / n) if n > 1e-15 else 2 * v
 
 
 def chordal_mean(Rs: np.ndarray) -> np.ndarray:

@@ -152,7 +152,7 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
         Rp = pred.image(pid[k]).cam_from_world().rotation.matrix()
         Rr = ref.image(rid[k]).cam_from_world().rotation.matrix()
         r_err = float(rotation_angle_deg(Rr @ (Rp @ sim.rotation.T).T))
-        vecs.append(_rotvec(Rp @ sim.rotation.T @ Rr.T))
+        vecs.append(rotvec(Rp @ sim.rotation.T @ Rr.T))
         t_err = float(np.linalg.norm(aligned[k] - cr[k]) / size)
         cam_p, cam_r = pred.image(pid[k]).camera, ref.image(rid[k]).camera
         Kp = np.array(pinhole_intrinsics(cam_p))
@@ -182,7 +182,7 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
     }
 
 
-def _rotvec(R: np.ndarray) -> np.ndarray:
+def rotvec(R: np.ndarray) -> np.ndarray:
     """[3] rotation vector (radians) of a rotation matrix, via pycolmap's quaternion."""
     x, y, z, w = np.asarray(pycolmap.Rotation3d(np.ascontiguousarray(R, dtype=np.float64)).quat, dtype=np.float64)
     if w < 0:

@@ -10,6 +10,7 @@ import pytest
 
 from benchmark_scripts import load_benchmark
 from posesplat.demo import make_demo
+from posesplat.metrics import rotvec
 from posesplat.scene import image_pose, load_model, set_image_pose
 
 
@@ -44,7 +45,7 @@ def test_a_linear_field_is_found_through_a_similarity(reference):
     ids = sorted(reference.images)
     Qr = np.array([image_pose(reference, i)[:3, :3].T for i in ids])
     Qm = mod.chordal_mean(Qr)
-    o = np.array([mod.rotvec(Q @ Qm.T) for Q in Qr])
+    o = np.array([rotvec(Q @ Qm.T) for Q in Qr])
     M = np.array([[0.01, 0.002, -0.004], [0.0, 0.006, 0.003], [0.005, -0.002, 0.008]])
     c = np.radians([0.05, -0.03, 0.02])
     sim_R = pycolmap.Rotation3d(np.array([0.3, -0.2, 0.1])).matrix()
