@@ -14,10 +14,16 @@ feature tracks how well they pin the intrinsics down, with pycolmap's bundle adj
   against the reference re-adjusted to the refined intrinsics (its intrinsics held, poses and points
   re-adjusted), which separates the pose error from the error the intrinsics' offset drags along.
 
+* for each ``--perturbed`` model (``refine-cameras perturb`` of the reference): the classical
+  baseline, a bundle adjustment of it on the tracks alone (no photometry), with the focal length free
+  and the principal point held where the perturbation put it, then with both free, scored against
+  the reference: what the tracks recover from that start, and where they put the principal point.
+
 * ``other_reference``: an independent pose set of the capture (fox: instant-ngp's, cameras only)
   against the model, with the turn all its cameras share (``refine-cameras eval`` explains it).
 
 usage: python benchmarks/observability.py [--model ../shared/data/fox/sparse/0] [--refined OUT/sparse/0 ...]
+                                         [--perturbed NOISY ...]
 """
 
 from __future__ import annotations
@@ -51,10 +57,23 @@ def held(ref: pycolmap.Reconstruction, focal: float = 0.0, pp: float = 0.0) -> d
             "poses_move": {k: v for k, v in medians(pose_errors(adjusted, ref)).items() if k in ("rotation_deg", "translation_rel")}}
 
 
+def tracks_only(perturbed: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> dict:
+    """Bundle adjustments of ``perturbed`` on its tracks (points and poses free, focal free; the
+    principal point held, then free), each scored against ``ref`` (medians)."""
+    out = {}
+    for name, pp in (("pp_held", False), ("pp_free", True)):
+        adjusted = bundle_adjust(perturbed, poses=True, focal=True, principal_point=pp)
+        out[name] = dict(medians(pose_errors(adjusted, ref)),
+                         reprojection_px=round(reprojection_errors(adjusted)["mean"], 5))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, default=FOX, help="the reference COLMAP model")
     ap.add_argument("--refined", type=Path, nargs="*", default=[], help="refined models to score")
+    ap.add_argument("--perturbed", type=Path, nargs="*", default=[],
+                    help="perturbed copies of the model: a tracks-only bundle adjustment from each")
     ap.add_argument("--other-reference", type=Path, default=FOX.parents[1] / "reference_ngp",
                     help="an independent pose set of the same capture (cameras only), compared with the model")
     a = ap.parse_args()
@@ -81,6 +100,7 @@ def main() -> None:
                        "against_reference_readjusted_to_its_intrinsics": medians(pose_errors(pred, given_k)),
                        "readjusted_reference_reprojection_px": round(reprojection_errors(given_k)["mean"], 5)})
     out["refined"] = scored
+    out["tracks_only"] = [dict(model=str(path), **tracks_only(load_model(path)[0], ref)) for path in a.perturbed]
     print(json.dumps(out, indent=1))
 
 

@@ -23,9 +23,10 @@ splats:
   learn_background: true  # a learned constant colour behind the splats (sky, walls beyond the points)
   lr_means: 1.6e-4        # learning rates (>= 0)
   hold_means_until: 0     # splat centres held (lr 0) before this step: the cameras move against the SfM geometry
-  restart_at: [500, 1000] # steps at which the splats start again from the SfM points, cameras kept:
-                          # splats grown on camera errors lock part of them in (fox: focal 0.3-0.6 %
-                          # left with restarts, 0.95-1.4 % without); [] = never; steps past the end are ignored
+  restart_at: [500, 1000, 1500]  # steps at which the splats start again from the SfM points, cameras kept:
+                          # splats grown on camera errors lock part of them in (fox: focal 0.14-0.38 %
+                          # left with three, 0.95-1.4 % without); [] = never; steps past the end are ignored;
+                          # none where most images have a camera of their own (only splats hold those)
   lr_scales: 5.0e-3
   lr_quats: 1.0e-3
   lr_opacity: 5.0e-2
@@ -53,6 +54,11 @@ cameras:
   polish_epochs: 3        # epochs (every image once) of each polish, rates decaying 10x
   polish_intrinsics: true # focal length and principal point move in the polish too
   lm_iterations: 2        # at the end, Levenberg-Marquardt iterations on each image's pose, splats held; 0 = none
+                          # (skipped when final_ba moves the poses: it would overwrite them)
+  final_ba: poses+focal   # then the poses (and focal lengths) re-adjusted to the model's own feature tracks:
+                          # a bundle adjustment, points triangulated from the cameras (never points3D), the
+                          # principal points held where the photometric fit put them; none | poses | poses+focal
+  final_ba_splat_steps: 300  # splat-only steps after it, cameras held, so the splats fit the adjusted cameras
 
 optim:
   steps: 3000             # optimisation steps (> 0)

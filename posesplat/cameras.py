@@ -79,6 +79,25 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     return torch.cat([top, bottom], dim=-2)
 
 
+def so3_log(R: torch.Tensor) -> torch.Tensor:
+    """[..., 3, 3] rotation -> [..., 3] rotation vector (float64), for angles below pi."""
+    R = R.to(torch.float64)
+    w = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    cos = ((R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1) / 2).clamp(-1.0, 1.0)
+    th = torch.acos(cos)
+    small = th * th < _SMALL_THETA2
+    # th / (2 sin th), its Taylor series for small angles
+    k = torch.where(small, 0.5 + th * th / 12 + 7 * th ** 4 / 720, th / (2 * torch.sin(torch.where(small, torch.ones_like(th), th))))
+    return k[..., None] * w
+
+
+def _left_jacobian(theta: torch.Tensor) -> torch.Tensor:
+    """[..., 3] -> [..., 3, 3] the V of :func:`se3_exp` (t = V rho), column by column."""
+    basis = torch.eye(3, dtype=torch.float64)
+    cols = [se3_exp(torch.cat([basis[j].expand_as(theta), theta], -1))[..., :3, 3] for j in range(3)]
+    return torch.stack(cols, -1)
+
+
 def rotation_angle_deg(R) -> np.ndarray:
     """Rotation angle(s) in degrees of rotation matrices [...,3,3] (robust for small angles)."""
     R = R.detach().cpu().double().numpy() if isinstance(R, torch.Tensor) else np.asarray(R, dtype=np.float64)
@@ -218,6 +237,29 @@ class CameraParams(torch.nn.Module):
     def set_fixed_cameras(self, fixed) -> None:
         """Hold these camera rows (or [C] bool mask) at their input intrinsics."""
         self.intr_free.copy_((~_as_index_mask(self.num_cameras, fixed, "fixed_cameras")).to(torch.float64)[:, None])
+
+    @torch.no_grad()
+    def set_viewmats(self, viewmats: torch.Tensor) -> None:
+        """Make the free images' refined T_cw equal ``viewmats`` [N,4,4] (fixed images are left):
+        the inverse of the SE(3) parametrisation, so :meth:`viewmats` gives them back to ~1e-12."""
+        V = torch.as_tensor(viewmats, dtype=torch.float64)
+        V0 = self.viewmats0
+        R = _mm(V[:, :3, :3], V0[:, :3, :3].transpose(1, 2))  # delta D = V V0^-1
+        t = V[:, :3, 3] - _mm(R, V0[:, :3, 3:])[..., 0]
+        theta = so3_log(R)
+        rho = torch.linalg.solve(_left_jacobian(theta), t[..., None])[..., 0]
+        xi = torch.cat([rho, theta], -1) / self.pose_unit
+        free = self.pose_free.bool()[:, 0]
+        self.pose_delta[free] = xi[free]
+
+    @torch.no_grad()
+    def set_focal(self, focal: torch.Tensor) -> None:
+        """Make the free cameras' refined (fx, fy) [C,2] (full resolution) equal ``focal``; a tied
+        camera takes their geometric mean."""
+        lf = torch.log(torch.as_tensor(focal, dtype=torch.float64) / self.intrinsics0[:, :2])
+        lf = torch.where(self.tie_focal[:, None], lf.mean(-1, keepdim=True).expand(-1, 2), lf)
+        free = self.intr_free.bool()[:, 0]
+        self.log_focal_delta[free] = (lf / self.focal_unit)[free]
 
     def param_groups(self) -> list[dict]:
         """Optimiser groups ``{"name", "params"}`` of the learnable groups ("pose", "focal", "pp")."""

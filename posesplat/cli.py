@@ -33,10 +33,12 @@ SUBCOMMANDS = ("perturb", "eval", "experiment", "view")
 
 # The demo scene is small (240x180 photos): render it at full size, in fewer steps. No splat
 # restarts: its 2,000 seed points need the whole run (restarts at 300 and 450: 27.0 dB, not 32.0).
+# No final bundle adjustment: its principal point stays 4.4 px off, and on 240x180 photos the poses
+# adjusted to it turn 1.1 deg to match (rotation 1.10 deg against 0.44; translation 0.0015 against 0.0100).
 DEMO_OVERRIDES = [
     "data.downscale=1", "optim.steps=900", "optim.coarse_to_fine=[2,1]", "cameras.warmup=150",
     "splats.sh_degree=1", "splats.densify_from=100", "splats.densify_until=600",
-    "splats.max_gaussians=40000", "splats.restart_at=[]", "run.checkpoint_every=0",
+    "splats.max_gaussians=40000", "splats.restart_at=[]", "cameras.final_ba=none", "run.checkpoint_every=0",
 ]
 
 

@@ -123,7 +123,7 @@ class SplatsConfig:
     # steps at which the splats start again from the SfM points (cameras, background, exposure kept):
     # splats grown on the input's camera errors lock part of them in; fresh ones let the cameras go on
     # (steps at or after optim.steps are ignored, as densify_until past the end is)
-    restart_at: list[int] = field(default_factory=lambda: [500, 1000])
+    restart_at: list[int] = field(default_factory=lambda: [500, 1000, 1500])
     lr_scales: float = 5e-3
     lr_quats: float = 1e-3
     lr_opacity: float = 5e-2
@@ -184,6 +184,12 @@ class CamerasConfig:
     # after the last step (and the last polish): Levenberg-Marquardt iterations on each image's
     # pose with the splats held (13 renders per iteration and image); 0 = none
     lm_iterations: int = 2
+    # after that: the poses (and focal lengths) re-adjusted to the model's own feature tracks, a
+    # bundle adjustment with the points triangulated from the cameras and the principal points
+    # held where the photometric fit put them (the tracks hardly pin those); none | poses | poses+focal.
+    # When it moves the poses, the pose LM above is skipped: the adjustment would overwrite it
+    final_ba: Literal["none", "poses", "poses+focal"] = "poses+focal"
+    final_ba_splat_steps: int = 300  # splat-only steps after it, cameras held, so the splats fit them
 
     def _check(self, c: _Checker) -> None:
         for i, name in enumerate(self.fixed_images):
@@ -196,6 +202,7 @@ class CamerasConfig:
         c.unique("fixed_cameras")
         c.at_least("warmup", 0)
         c.at_least("lone_camera_warmup", 0)
+        c.at_least("final_ba_splat_steps", 0)
         c.between("intrinsics_momentum", 0.0, 0.9999)
         for name in ("lr_pose", "lr_focal", "lr_pp"):
             c.at_least(name, 0.0)

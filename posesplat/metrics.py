@@ -332,20 +332,20 @@ def with_cameras(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | 
 
 
 def bundle_adjust(rec: pycolmap.Reconstruction, *, poses: bool, focal: bool = False, principal_point: bool = False,
-                  distortion: bool = False) -> pycolmap.Reconstruction:
+                  distortion: bool = False, constant_images=(), constant_cameras=()) -> pycolmap.Reconstruction:
     """pycolmap's bundle adjustment of a copy of ``rec`` on its feature tracks: the 3D points always
-    move, the poses and intrinsics as asked (the rest held). One solver thread: the same result on
-    every machine."""
+    move, the poses and intrinsics as asked (the rest held), never those of ``constant_images``
+    (image ids) and ``constant_cameras`` (camera ids). One solver thread: the same result on every
+    machine."""
     work = pycolmap.Reconstruction(rec)
     config = pycolmap.BundleAdjustmentConfig()
     for iid in work.reg_image_ids():
         config.add_image(iid)
-    if not (focal or principal_point or distortion):
-        for cid in work.cameras:
-            config.set_constant_cam_intrinsics(cid)
-    if not poses:
-        for fid in work.frames:
-            config.set_constant_rig_from_world_pose(fid)
+    for cid in work.cameras if not (focal or principal_point or distortion) else constant_cameras:
+        config.set_constant_cam_intrinsics(cid)
+    held = set(work.frames) if not poses else {work.image(iid).frame_id for iid in constant_images}
+    for fid in sorted(held):
+        config.set_constant_rig_from_world_pose(fid)
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length, options.refine_principal_point = focal, principal_point
     options.refine_extra_params, options.refine_rig_from_world = distortion, poses

@@ -22,9 +22,11 @@ from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
 from .config import Config
 from .gaussians import Densifier, MCMCDensifier, Splats, active_sh_degree
 from .lm import levenberg_marquardt
-from .metrics import psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale, umeyama
+from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale, umeyama,
+                      with_cameras)
 from .render import render, set_num_threads
-from .scene import Scene, points3d
+from .scene import Scene, image_pose, points3d
+from .tracks import adjust_to_tracks, focal_lengths, retriangulated
 
 
 class Interrupted(Exception):
@@ -128,6 +130,10 @@ class Refiner:
             fixed_cameras=[cam_rows[c] for c in cfg.cameras.fixed_cameras])
         # [C] cameras seen by one image only: their intrinsics wait for cameras.lone_camera_warmup
         self.lone_cameras = torch.bincount(self.cams.camera_index, minlength=self.cams.num_cameras) == 1
+        # restarts free intrinsics that many images share; where most images have a camera of their
+        # own (sacre_coeur), only the splats hold those, and fresh ones let them drift (3.1 % vs 1.2 %)
+        mostly_lone = float(self.lone_cameras[self.cams.camera_index].double().mean()) > 0.5
+        self.restart_steps = [] if mostly_lone else [r for r in cfg.splats.restart_at if r < cfg.optim.steps]
         V0 = scene.viewmats()
         self.probe = xyz[:: max(1, len(xyz) // 2000)].double()  # points that tell front from behind
         self.front0 = self._front_share(V0)
@@ -179,6 +185,7 @@ class Refiner:
         self.polish_s = 0.0  # seconds in camera-only polish epochs
         self.lm_s = 0.0  # seconds in the final Levenberg-Marquardt pose steps
         self.lm_costs: list[tuple[float, float]] = []  # per image: mean Huber loss before, after
+        self.ba_report: Optional[dict] = None  # what cameras.final_ba did (adjust_to_tracks)
 
     def _seed_splats(self) -> Splats:
         s = self.cfg.splats
@@ -264,7 +271,8 @@ class Refiner:
         if self.exposure is not None:
             self.exp_opt.zero_grad(set_to_none=True)
 
-    def train_step(self, step: int, index: int) -> dict:
+    def train_step(self, step: int, index: int, splats_only: bool = False) -> dict:
+        """One step on image ``index``; ``splats_only``: the cameras and the densification held."""
         cfg = self.cfg
         factor = cfg.optim.pyramid_factor(step)
         degree = active_sh_degree(step, cfg.splats.sh_every, cfg.splats.sh_degree)
@@ -285,12 +293,13 @@ class Refiner:
             h, w = target.shape[:2]
             self.densifier.update(out, grad_scale=0.5 * max(w, h))  # NDC units, as 3DGS
         self.opt.step()
-        if self.cam_opt is not None and step >= cfg.cameras.warmup:
+        if not splats_only and self.cam_opt is not None and step >= cfg.cameras.warmup:
             if not self._step_cameras(self.cam_opt, step):
                 info["skipped"] = True
         if self.exposure is not None:
             self.exp_opt.step()
-        self._densify(step)
+        if not splats_only:
+            self._densify(step)
         with torch.no_grad():
             info["psnr"] = psnr(img.detach().clamp(0, 1), target)
         info["gaussians"] = len(self.splats)
@@ -298,14 +307,20 @@ class Refiner:
 
     def _step_cameras(self, opt: torch.optim.Optimizer, step: int) -> bool:
         """One camera optimiser step; images it throws behind the scene are put back (False). The
-        intrinsics of cameras seen by one image hold still before ``cameras.lone_camera_warmup``."""
+        intrinsics of cameras seen by one image hold still while ``_lone_held``."""
         before = self.cams.pose_delta.detach().clone()
-        if step < self.cfg.cameras.lone_camera_warmup and bool(self.lone_cameras.any()):
-            # no gradient and no Adam state yet: those rows do not move at all
+        held = []
+        if self._lone_held(step):
+            # no gradient, and their values put back after the step: Adam's momentum from before a
+            # splat restart would move them otherwise
             for p in (self.cams.log_focal_delta, self.cams.pp_delta):
                 if p.grad is not None:
                     p.grad[self.lone_cameras] = 0
+                held.append((p, p.detach()[self.lone_cameras].clone()))
         opt.step()  # momentum moves every image, not only this one: check them all
+        with torch.no_grad():
+            for p, value in held:
+                p[self.lone_cameras] = value
         behind = self._behind_the_scene()
         if not behind.any():
             return True
@@ -313,6 +328,14 @@ class Refiner:
             self.cams.pose_delta[behind] = before[behind]
         self._reject(step, int(behind.nonzero()[0]), "camera driven behind the scene")
         return False
+
+    def _lone_held(self, step: int) -> bool:
+        """Whether the intrinsics of cameras seen by one image hold at ``step``: for
+        ``cameras.lone_camera_warmup`` steps after the splats start, at step 0 or at a restart."""
+        if not bool(self.lone_cameras.any()):
+            return False
+        start = max([0] + [r for r in self.restart_steps if r <= step])
+        return step - start < self.cfg.cameras.lone_camera_warmup
 
     def _polish_due(self, step: int) -> bool:
         c = self.cfg.cameras
@@ -452,7 +475,7 @@ class Refiner:
             step = self.step
             if step == cfg.cameras.warmup and self.warmup_eval is None:
                 self.warmup_eval = self.evaluate(refined=False)
-            if step in cfg.splats.restart_at:  # at the step's start: a checkpoint of step S resumes before it
+            if step in self.restart_steps:  # at the step's start: a checkpoint of step S resumes before it
                 self.restart_splats()
             if self._polish_due(step):
                 self.polish_cameras(step)
@@ -475,10 +498,69 @@ class Refiner:
         if self._polish_due(self.step):
             self.polish_cameras(self.step)
             self.elapsed = time.perf_counter() - t0
-        if cfg.cameras.lm_iterations and cfg.cameras.poses and self.step >= cfg.cameras.warmup:
+        ba_poses, ba_focal = self._final_ba_moves()
+        if cfg.cameras.lm_iterations and cfg.cameras.poses and self.step >= cfg.cameras.warmup and not ba_poses:
             self.lm_poses()
             self.elapsed = time.perf_counter() - t0
+        if ba_poses or ba_focal:
+            self.adjust_to_tracks(poses=ba_poses, focal=ba_focal)
+            self.fit_splats(cfg.cameras.final_ba_splat_steps)
+            self.elapsed = time.perf_counter() - t0
         return self.finish(self.elapsed)
+
+    def _final_ba_moves(self) -> tuple[bool, bool]:
+        """(poses, focal lengths) that ``cameras.final_ba`` re-adjusts to the tracks in this run."""
+        c = self.cfg.cameras
+        if c.final_ba == "none" or self.cam_opt is None or self.step < c.warmup:
+            return False, False
+        poses = c.poses and bool(self.cams.pose_free.any())
+        focal = c.final_ba == "poses+focal" and c.focal and bool(self.cams.intr_free.any())
+        return poses, focal
+
+    @torch.no_grad()
+    def adjust_to_tracks(self, poses: bool = True, focal: bool = True) -> None:
+        """The current cameras re-adjusted to the model's tracks (``posesplat.tracks.adjust_to_tracks``:
+        points triangulated from these cameras, principal points and distortion held, fixed images
+        and cameras held), then moved by the similarity that maps their centres back onto the
+        current ones, so the splats' frame stays; records ``self.ba_report``."""
+        t0 = time.perf_counter()
+        cams = self.cams
+        rec = with_cameras(self.scene.reconstruction, viewmats=cams.export_viewmats(),
+                           intrinsics=cams.export_intrinsics())
+        fixed_images = [iid for k, iid in enumerate(cams.image_ids) if not bool(cams.pose_free[k, 0])]
+        fixed_cameras = [cid for k, cid in enumerate(cams.camera_ids) if not bool(cams.intr_free[k, 0])]
+        start = retriangulated(rec)
+        out = adjust_to_tracks(rec, poses=poses, focal=focal, constant_images=fixed_images, constant_cameras=fixed_cameras)
+        V0 = cams.viewmats()
+        V = torch.stack([torch.from_numpy(image_pose(out, iid)) for iid in cams.image_ids])
+        if not fixed_images:  # else those images hold the frame already
+            sim = umeyama(_centres(V).numpy(), _centres(V0).numpy())
+            V = _apply_sim3(V, float(sim.scale), torch.as_tensor(sim.rotation), torch.as_tensor(sim.translation))
+        K0 = cams.camera_intrinsics()
+        if poses:
+            cams.set_viewmats(V)
+        if focal:
+            cams.set_focal(focal_lengths(out, cams.camera_ids))
+        moved = rotation_angle_deg(cams.viewmats()[:, :3, :3] @ V0[:, :3, :3].transpose(1, 2))
+        self.ba_report = {
+            "mode": self.cfg.cameras.final_ba, "poses": poses, "focal": focal,
+            "points": len(start.points3D),
+            "reprojection_px": {"before": reprojection_errors(start)["mean"], "after": reprojection_errors(out)["mean"]},
+            "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
+            "focal_moved_pct": [float(v) for v in (100 * (cams.camera_intrinsics()[:, :2] / K0[:, :2] - 1)).abs().amax(1)],
+            "time_s": time.perf_counter() - t0,
+        }
+
+    def fit_splats(self, steps: int) -> None:
+        """``steps`` splat-only steps (cameras held) at the last step's schedule, images in the run's order."""
+        t0 = time.perf_counter()
+        last = self.cfg.optim.steps - 1
+        for _ in range(steps):
+            if not self.order:
+                self.order = torch.randperm(len(self.scene), generator=self.gen).tolist()
+            self.train_step(last, self.order.pop(), splats_only=True)
+        if self.ba_report is not None:
+            self.ba_report.update(splat_steps=steps, splat_s=time.perf_counter() - t0)
 
     def request_stop(self) -> None:
         """Ask the loop to write a checkpoint and stop after the current step (signal-safe)."""
@@ -585,6 +667,8 @@ class Refiner:
             "gauge": {"scale": s, "rotation_deg": float(rotation_angle_deg(R[None])[0]),
                       "translation": float(torch.linalg.norm(t))},
             "iterations": self.cfg.optim.steps,
+            "splat_restarts": self.restart_steps,
+            "final_ba": self.ba_report,
             "skipped_steps": self.skipped,
             "gaussians": len(self.splats),
             "conditioning_px_per_unit": self.hints,

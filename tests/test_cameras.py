@@ -317,3 +317,43 @@ def test_conditioning_hints_match_finite_differences(fox):
     half = conditioning_hints(fox, downscale=2.0)
     assert half["principal_point"] == pytest.approx(hints["principal_point"] / 2)
     assert half["rotation"] == pytest.approx(hints["rotation"] / 2, rel=0.05)  # subsampled points
+
+
+@pytest.mark.parametrize("angle", [1e-4, 0.01, 0.5, 3.0])
+def test_so3_log_inverts_the_exponential(angle):
+    from posesplat.cameras import so3_log
+
+    axis = torch.tensor([0.3, -0.5, 0.81], dtype=torch.float64)
+    theta = axis / axis.norm() * angle
+    R = se3_exp(torch.cat([torch.zeros(3, dtype=torch.float64), theta]))[:3, :3]
+    torch.testing.assert_close(so3_log(R), theta, rtol=0, atol=1e-10)
+
+
+def test_set_viewmats_and_focal_are_the_parametrisation_inverted():
+    """Arbitrary targets in, the same T_cw and (fx, fy) out of :meth:`viewmats` and
+    :meth:`camera_intrinsics`, whatever the units; fixed images and cameras keep their input."""
+    g = torch.Generator().manual_seed(0)
+    n = 5
+    V0 = se3_exp(torch.randn(n, 6, generator=g, dtype=torch.float64))
+    K0 = torch.tensor([[100.0, 110, 50, 40], [90.0, 90, 45, 35]], dtype=torch.float64)
+    cams = CameraParams(V0, K0, [[100, 80], [90, 70]], [0, 0, 1, 1, 1], tie_focal=[False, True],
+                        fixed_images=[2], fixed_cameras=None)
+    cams.set_units(pose=[0.1, 0.2, 0.3, 0.01, 0.02, 0.03], focal=[0.01, 0.02])
+    target = se3_exp(0.05 * torch.randn(n, 6, generator=g, dtype=torch.float64)) @ V0
+    cams.set_viewmats(target)
+    V = cams.viewmats().detach()
+    free = [0, 1, 3, 4]
+    torch.testing.assert_close(V[free], target[free], rtol=0, atol=1e-12)
+    torch.testing.assert_close(V[2], V0[2], rtol=0, atol=0)
+    cams.set_focal(torch.tensor([[103.0, 108.0], [92.0, 94.0]], dtype=torch.float64))
+    K = cams.camera_intrinsics().detach()
+    torch.testing.assert_close(K[0, :2], torch.tensor([103.0, 108.0], dtype=torch.float64), rtol=1e-14, atol=0)
+    tied = math.sqrt(92.0 * 94.0)  # one focal length: their geometric mean
+    torch.testing.assert_close(K[1, :2], torch.tensor([tied, tied], dtype=torch.float64), rtol=1e-14, atol=0)
+    torch.testing.assert_close(K[:, 2:], K0[:, 2:], rtol=0, atol=0)
+    cams.set_fixed_cameras([0])
+    before = cams.camera_intrinsics().detach().clone()
+    cams.set_focal(torch.tensor([[1.0, 1.0], [92.0, 94.0]], dtype=torch.float64))
+    # a fixed camera shows its input; set_focal leaves its parameter as it was
+    torch.testing.assert_close(cams.camera_intrinsics().detach()[0], K0[0], rtol=0, atol=0)
+    torch.testing.assert_close(cams.camera_intrinsics().detach()[1], before[1], rtol=0, atol=0)

@@ -113,7 +113,7 @@ def test_a_resumed_run_with_camera_polish_ends_bit_for_bit_as_an_uninterrupted_o
     """Polishes at steps 11, 17, 23, 29 and the end (then the pose LM); stopped after step 14, or
     right before the polish of step 17, then resumed from the checkpoint's state."""
     over = ["cameras.warmup=5", "cameras.polish_every=6", "cameras.polish_epochs=1", "optim.steps=30",
-            "rerun.enabled=false"]
+            "rerun.enabled=false", "cameras.final_ba=none"]
     whole = _resumed_ends_as_whole(tmp_path_factory, over, stop_after)
     assert whole.report["time_s"]["camera_polish"] > 0 and whole.report["time_s"]["camera_lm"] > 0
 
@@ -149,7 +149,7 @@ def test_pose_lm_moves_only_the_free_poses_and_brings_a_knocked_pose_back(tmp_pa
 
 def test_pose_lm_runs_once_after_the_loop_and_lands_in_the_report(tmp_path_factory, monkeypatch):
     r = _demo_refiner(tmp_path_factory, ["cameras.warmup=2", "optim.steps=6", "cameras.lm_iterations=1",
-                                         "rerun.enabled=false"])
+                                         "rerun.enabled=false", "cameras.final_ba=none"])
     calls = []
     real = r.lm_poses
     monkeypatch.setattr(r, "lm_poses", lambda: (calls.append(r.step), real()))
@@ -163,8 +163,60 @@ def test_pose_lm_runs_once_after_the_loop_and_lands_in_the_report(tmp_path_facto
     assert off.run().report["pose_lm"]["images"] == 0 and calls == [6]
 
 
-def _demo_with_a_lone_camera(tmp_path_factory):
-    """The demo model (text) with its first image moved onto a camera of its own (id 2)."""
+def test_final_ba_adjusts_the_cameras_to_the_tracks_then_fits_the_splats_to_them(tmp_path_factory, monkeypatch):
+    over = ["cameras.warmup=2", "optim.steps=8", "cameras.final_ba_splat_steps=5", "rerun.enabled=false",
+            "cameras.lm_iterations=1"]
+    r = _demo_refiner(tmp_path_factory, over)
+    calls, seen = [], {}
+    monkeypatch.setattr(r, "lm_poses", lambda: calls.append("lm"))
+    adjust, fit = r.adjust_to_tracks, r.fit_splats
+
+    def watched_adjust(**kw):
+        seen["before"] = (r.cams.viewmats().detach().clone(), r.cams.camera_intrinsics().detach().clone())
+        adjust(**kw)
+        seen["after"] = (r.cams.viewmats().detach().clone(), r.cams.camera_intrinsics().detach().clone(),
+                         r.splats.means.detach().clone())
+
+    def watched_fit(steps):
+        fit(steps)
+        seen["fitted"] = (r.cams.viewmats().detach().clone(), r.cams.camera_intrinsics().detach().clone(),
+                          r.splats.means.detach().clone())
+
+    monkeypatch.setattr(r, "adjust_to_tracks", watched_adjust)
+    monkeypatch.setattr(r, "fit_splats", watched_fit)
+    report = r.run().report
+    assert calls == [], "the pose LM ran though the adjustment overwrites the poses"
+    (V0, K0), (V1, K1, m1), (V2, K2, m2) = seen["before"], seen["after"], seen["fitted"]
+    assert not torch.equal(V0, V1) and not torch.equal(K0[:, :2], K1[:, :2]), "the adjustment moved nothing"
+    assert torch.equal(K0[:, 2:], K1[:, 2:]), "the principal point moved"
+    assert torch.equal(V1, V2) and torch.equal(K1, K2), "the splat-only steps moved a camera"
+    assert not torch.equal(m1, m2), "the splats did not train after the adjustment"
+    ba = report["final_ba"]
+    assert ba["poses"] and ba["focal"] and ba["splat_steps"] == 5
+    assert ba["reprojection_px"]["after"] < ba["reprojection_px"]["before"]
+    # the similarity gauge stays: the adjusted centres sit on the ones before, in the least-squares sense
+    c0, c1 = (-(V[:, :3, :3].transpose(1, 2) @ V[:, :3, 3:])[..., 0] for V in (V0, V1))
+    assert float((c1 - c0).mean(0).norm()) < 1e-9 * float(c0.norm(dim=1).max())
+
+
+def test_final_ba_off_or_poses_only(tmp_path_factory):
+    base = ["cameras.warmup=2", "optim.steps=6", "rerun.enabled=false", "cameras.lm_iterations=0"]
+    assert _demo_refiner(tmp_path_factory, base + ["cameras.final_ba=none"]).run().report["final_ba"] is None
+    r = _demo_refiner(tmp_path_factory, base + ["cameras.final_ba=poses", "cameras.final_ba_splat_steps=0"])
+    seen, adjust = [], r.adjust_to_tracks
+
+    def watched(**kw):
+        seen.append(r.cams.camera_intrinsics().detach().clone())
+        adjust(**kw)
+
+    r.adjust_to_tracks = watched
+    ba = r.run().report["final_ba"]
+    assert ba["poses"] and not ba["focal"] and len(seen) == 1
+    assert torch.equal(seen[0], r.cams.camera_intrinsics().detach()), "poses only, but an intrinsic moved"
+
+
+def _demo_with_lone_cameras(tmp_path_factory, count: int = 1):
+    """The demo model (text) with its first ``count`` images moved onto cameras of their own (ids 2, 3, ...)."""
     import pycolmap
 
     demo = _demo_dir(tmp_path_factory)
@@ -174,14 +226,15 @@ def _demo_with_a_lone_camera(tmp_path_factory):
     for name in ("rigs.txt", "frames.txt"):  # pycolmap makes one rig per camera when they are absent
         (out / name).unlink(missing_ok=True)
     cams = (out / "cameras.txt").read_text().splitlines()
-    (out / "cameras.txt").write_text("\n".join(cams + ["2" + cams[-1][1:]]) + "\n")
-    # the first image's line: IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME
-    edit_data_line(out / "images.txt", 0, lambda t: t[:8] + ["2"] + t[9:])
+    extra = [f"{k + 2}" + cams[-1][1:] for k in range(count)]
+    (out / "cameras.txt").write_text("\n".join(cams + extra) + "\n")
+    for k in range(count):  # an image's line: IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME
+        edit_data_line(out / "images.txt", 2 * k, lambda t, k=k: t[:8] + [str(k + 2)] + t[9:])
     return Scene.load(out, demo / "images", downscale=2)
 
 
 def test_a_camera_seen_by_one_image_keeps_its_intrinsics_until_the_lone_warmup(tmp_path_factory):
-    scene = _demo_with_a_lone_camera(tmp_path_factory)
+    scene = _demo_with_lone_cameras(tmp_path_factory)
     assert sorted(scene.cameras) == [1, 2] and scene.images[0].camera_id == 2
     cfg = apply_overrides(load_config(None), ["data.downscale=2", "optim.threads=1", "splats.densify_from=1000",
                                               "splats.densify_until=1000", "optim.coarse_to_fine=[1]",
@@ -202,9 +255,37 @@ def test_a_camera_seen_by_one_image_keeps_its_intrinsics_until_the_lone_warmup(t
     assert not torch.equal(r.cams.camera_intrinsics().detach()[lone], K0[lone]), "held after its warm-up"
 
 
+def test_a_lone_camera_holds_again_after_a_splat_restart(tmp_path_factory):
+    """Fresh splats hold a one-image camera's intrinsics no better than the first seeds: they wait
+    ``lone_camera_warmup`` steps again, though Adam's momentum from before would move them."""
+    scene = _demo_with_lone_cameras(tmp_path_factory)
+    cfg = apply_overrides(load_config(None), ["data.downscale=2", "optim.threads=1", "splats.densify_from=1000",
+                                              "splats.densify_until=1000", "optim.coarse_to_fine=[1]",
+                                              "cameras.warmup=0", "cameras.lone_camera_warmup=3",
+                                              "splats.restart_at=[6]"])
+    r = Refiner(scene, cfg)
+    assert r.restart_steps == [6]  # one image in 16 has a camera of its own
+    lone = r.cams.camera_ids.index(2)
+    for step in range(6):
+        r.train_step(step, 0)
+    r.restart_splats()
+    K0 = r.cams.camera_intrinsics().detach().clone()
+    for step in range(6, 9):
+        r.train_step(step, step % 2 * 5)
+    assert torch.equal(r.cams.camera_intrinsics().detach()[lone], K0[lone]), "moved while the fresh splats warmed up"
+    r.train_step(9, 0)
+    assert not torch.equal(r.cams.camera_intrinsics().detach()[lone], K0[lone]), "held past its warm-up"
+
+
+def test_no_restarts_where_most_images_have_a_camera_of_their_own(tmp_path_factory):
+    cfg = apply_overrides(load_config(None), ["data.downscale=2", "splats.restart_at=[6]", "optim.steps=12"])
+    assert Refiner(_demo_with_lone_cameras(tmp_path_factory, count=8), cfg).restart_steps == [6]  # 8 of 16
+    assert Refiner(_demo_with_lone_cameras(tmp_path_factory, count=9), cfg).restart_steps == []
+
+
 def test_restart_at_seeds_the_splats_afresh_and_keeps_the_cameras(tmp_path_factory):
     over = ["cameras.warmup=0", "splats.restart_at=[6]", "optim.steps=9", "rerun.enabled=false",
-            "cameras.lm_iterations=0"]
+            "cameras.lm_iterations=0", "cameras.final_ba=none"]
     r = _demo_refiner(tmp_path_factory, over)
     seed = {k: v.detach().clone() for k, v in r.splats.params().items()}
     snap = lambda: ({k: v.detach().clone() for k, v in r.splats.params().items()},

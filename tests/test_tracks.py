@@ -1,0 +1,122 @@
+"""posesplat/tracks.py: points triangulated from given cameras, and the cameras re-adjusted to the
+model's tracks (the final bundle adjustment of the Refiner)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+
+from posesplat.demo import make_demo
+from posesplat.metrics import perturb, pose_errors, reprojection_errors, with_cameras
+from posesplat.scene import load_model, pinhole_intrinsics
+from posesplat.tracks import Tracks, adjust_to_tracks, retriangulated, triangulate
+from scenes import look_at
+
+
+def _synthetic():
+    """Five cameras around 40 points, every point seen by every camera, exact rays."""
+    g = torch.Generator().manual_seed(0)
+    X = torch.rand(40, 3, generator=g, dtype=torch.float64) - 0.5
+    V = torch.stack([look_at(torch.tensor([3.0 * np.sin(a), 0.3, -3.0 * np.cos(a)]), torch.zeros(3))
+                     for a in np.linspace(-0.6, 0.6, 5)])
+    rays = []
+    for v in V:
+        Xc = X @ v[:3, :3].T + v[:3, 3]
+        rays.append(Xc[:, :2] / Xc[:, 2:])
+    return X, V, Tracks(list(range(5)), np.arange(40, dtype=np.uint64), [torch.arange(40)] * 5, rays)
+
+
+def test_triangulate_gives_the_points_back():
+    X, V, tracks = _synthetic()
+    torch.testing.assert_close(triangulate(tracks, V), X, rtol=0, atol=1e-9)
+    moved = V.clone()
+    moved[2, 0, 3] += 0.05  # one camera off: the points follow it, a little
+    err = (triangulate(tracks, moved) - X).norm(dim=1)
+    assert 1e-4 < float(err.mean()) < 0.05
+
+
+def test_parallel_rays_give_no_point():
+    X, V, tracks = _synthetic()
+    twice = Tracks([0, 1], tracks.point_ids, [tracks.point[0]] * 2, [tracks.ray[0]] * 2)  # one view twice
+    assert bool(torch.isnan(triangulate(twice, V[:1].expand(2, 4, 4))).all())
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    return make_demo(tmp_path_factory.mktemp("tracks") / "demo")
+
+
+def test_keypoints_of_a_distorted_camera_give_the_pinhole_rays(demo):
+    """The demo's true model given as SIMPLE_RADIAL (k = 0.05), its keypoints distorted to match:
+    the tracks' rays are the pinhole model's."""
+    pinhole, _ = load_model(demo / "reference" / "0")
+    radial = pycolmap.Reconstruction(pinhole)
+    for cid, cam in list(radial.cameras.items()):
+        fx, _, cx, cy = cam.params
+        cam.model = pycolmap.CameraModelId.SIMPLE_RADIAL
+        cam.params = np.array([fx, cx, cy, 0.05])
+        radial.cameras[cid] = cam
+    moved = 0.0
+    for iid, im in radial.images.items():
+        pin = pinhole.camera(im.camera_id)
+        for p in im.points2D:
+            before = p.xy.copy()
+            p.xy = radial.camera(im.camera_id).img_from_cam(np.append(pin.cam_from_img(p.xy), 1.0))
+            moved = max(moved, float(np.abs(p.xy - before).max()))
+    assert moved > 1.0, "the distortion did not move the keypoints: the test sees nothing"
+    a, b = Tracks.from_reconstruction(pinhole), Tracks.from_reconstruction(radial)
+    assert np.array_equal(a.point_ids, b.point_ids)
+    for pa, pb, ra, rb in zip(a.point, b.point, a.ray, b.ray):
+        assert torch.equal(pa, pb)
+        torch.testing.assert_close(ra, rb, rtol=0, atol=1e-9)
+
+
+def test_retriangulated_points_come_from_the_cameras_not_the_model(demo):
+    truth, _ = load_model(demo / "reference" / "0")
+    scrambled = pycolmap.Reconstruction(truth)
+    rng = np.random.default_rng(0)
+    for pid in scrambled.points3D:
+        scrambled.points3D[pid].xyz = scrambled.points3D[pid].xyz + rng.normal(0, 1.0, 3)
+    assert reprojection_errors(scrambled)["mean"] > 20
+    a, b = retriangulated(truth), retriangulated(scrambled)
+    assert sorted(a.points3D) == sorted(b.points3D) and len(a.points3D) > 1000
+    assert all(np.array_equal(a.points3D[p].xyz, b.points3D[p].xyz) for p in a.points3D)
+    assert reprojection_errors(a)["mean"] < 0.6  # the demo's keypoints carry ~0.3 px of noise
+    assert all(a.points3D[p].track.length() >= 2 for p in a.points3D)
+
+
+def _with_true_pp(noisy, truth):
+    """``noisy`` with every camera's principal point put back to the truth's."""
+    K = {}
+    for cid in noisy.cameras:
+        fx, fy, _, _ = pinhole_intrinsics(noisy.camera(cid))
+        K[cid] = (fx, fy) + pinhole_intrinsics(truth.camera(cid))[2:]
+    return with_cameras(noisy, intrinsics=K)
+
+
+def test_adjusting_to_the_tracks_recovers_poses_and_focal_given_the_principal_point(demo):
+    truth, _ = load_model(demo / "reference" / "0")
+    noisy = _with_true_pp(perturb(truth, rot_deg=1, trans=0.02, focal=0.03, pp=0, seed=3), truth)
+    before = pose_errors(noisy, truth)
+    out = adjust_to_tracks(noisy, focal=True)
+    after = pose_errors(out, truth)
+    assert before["rotation_deg"]["median"] > 0.5 and before["focal_pct"]["median"] > 2.9
+    assert after["rotation_deg"]["median"] < 0.1 and after["focal_pct"]["median"] < 0.1
+    assert after["translation_rel"]["median"] < 0.002
+    assert after["pp_px"]["max"] < 1e-9  # held
+    held = adjust_to_tracks(noisy, focal=False)
+    assert pose_errors(held, truth)["focal_pct"]["median"] == pytest.approx(before["focal_pct"]["median"])
+
+
+def test_constant_images_and_cameras_hold(demo):
+    truth, _ = load_model(demo / "reference" / "0")
+    noisy = perturb(truth, rot_deg=1, trans=0.02, focal=0.03, seed=4)
+    first = sorted(noisy.reg_image_ids())[0]
+    out = adjust_to_tracks(noisy, focal=True, constant_images=[first], constant_cameras=list(noisy.cameras))
+    assert np.array_equal(out.image(first).cam_from_world().matrix(), noisy.image(first).cam_from_world().matrix())
+    for cid in noisy.cameras:
+        assert np.array_equal(out.camera(cid).params, noisy.camera(cid).params)
+    other = sorted(noisy.reg_image_ids())[1]
+    assert not np.array_equal(out.image(other).cam_from_world().matrix(), noisy.image(other).cam_from_world().matrix())
