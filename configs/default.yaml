@@ -57,7 +57,8 @@ cameras:
                           # (skipped when final_ba moves the poses: it would overwrite them)
   final_ba: poses+focal   # then the poses (and focal lengths) re-adjusted to the model's own feature tracks:
                           # a bundle adjustment, points triangulated from the cameras (never points3D), the
-                          # principal points held where the photometric fit put them; none | poses | poses+focal
+                          # principal points held where the photometric fit put them; none | poses | poses+focal;
+                          # not where most images have a camera of their own (their intrinsics are too loose)
   final_ba_splat_steps: 300  # splat-only steps after it, cameras held, so the splats fit the adjusted cameras
 
 optim:

@@ -16,6 +16,7 @@ splats:
 cameras:
   warmup: 20
   lone_camera_warmup: 40   # the default's 300 is past this run's end
+  final_ba_splat_steps: 20 # the default's 300 would outlast the run itself
 
 optim:
   steps: 80

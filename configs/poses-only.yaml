@@ -8,6 +8,9 @@ cameras:
   # rotation error after 3000 steps is 0.183 deg instead of 0.208, for ~35 % more time
   polish_every: 300
   warmup: 300   # what the figures above were measured with
+  # no final bundle adjustment: with the input's intrinsics held, the optimum of the input's own
+  # tracks is (for a COLMAP model) its own poses, so it would undo a poses-only refinement
+  final_ba: none
 
 splats:
   restart_at: []  # the figures above were measured without the default's restarts

@@ -284,6 +284,12 @@ def _print_comparison(report: dict) -> None:
     lines.append(f"track reprojection error {rp['before']['mean']:.3f} px -> {rp['after']['mean']:.3f} px "
                  f"(points re-fitted to the cameras: {rp['before_retriangulated']['mean']:.3f} px -> "
                  f"{rp['after_retriangulated']['mean']:.3f} px)")
+    ba = report.get("final_ba")
+    if ba:
+        moved = "poses and focal lengths" if ba["focal"] else "poses"
+        lines.append(f"final bundle adjustment ({moved} on the tracks, principal points held): "
+                     f"{ba['reprojection_px']['before']:.3f} px -> {ba['reprojection_px']['after']:.3f} px, "
+                     f"rotations moved {ba['rotation_moved_deg']['median']:.3f} deg (median)")
     if ref:
         b, a = ref["before"], ref["after"]
         lines.append("| error vs truth (median) | before | after |")

@@ -130,10 +130,12 @@ class Refiner:
             fixed_cameras=[cam_rows[c] for c in cfg.cameras.fixed_cameras])
         # [C] cameras seen by one image only: their intrinsics wait for cameras.lone_camera_warmup
         self.lone_cameras = torch.bincount(self.cams.camera_index, minlength=self.cams.num_cameras) == 1
-        # restarts free intrinsics that many images share; where most images have a camera of their
-        # own (sacre_coeur), only the splats hold those, and fresh ones let them drift (3.1 % vs 1.2 %)
-        mostly_lone = float(self.lone_cameras[self.cams.camera_index].double().mean()) > 0.5
-        self.restart_steps = [] if mostly_lone else [r for r in cfg.splats.restart_at if r < cfg.optim.steps]
+        # restarts and the final bundle adjustment serve intrinsics that many images share. Where most
+        # images have a camera of their own (sacre_coeur), only the splats and that image hold those:
+        # fresh splats let them drift (focal 3.1 % from the SfM's, 1.2 % without), and the tracks turn
+        # the poses to match their errors (focal 1.6 %, translation 0.0040 against 0.0031)
+        self.mostly_lone = float(self.lone_cameras[self.cams.camera_index].double().mean()) > 0.5
+        self.restart_steps = [] if self.mostly_lone else [r for r in cfg.splats.restart_at if r < cfg.optim.steps]
         V0 = scene.viewmats()
         self.probe = xyz[:: max(1, len(xyz) // 2000)].double()  # points that tell front from behind
         self.front0 = self._front_share(V0)
@@ -186,6 +188,7 @@ class Refiner:
         self.lm_s = 0.0  # seconds in the final Levenberg-Marquardt pose steps
         self.lm_costs: list[tuple[float, float]] = []  # per image: mean Huber loss before, after
         self.ba_report: Optional[dict] = None  # what cameras.final_ba did (adjust_to_tracks)
+        self.ba_s = self.ba_splats_s = 0.0  # seconds in it and in the splat-only steps after it
 
     def _seed_splats(self) -> Splats:
         s = self.cfg.splats
@@ -511,7 +514,7 @@ class Refiner:
     def _final_ba_moves(self) -> tuple[bool, bool]:
         """(poses, focal lengths) that ``cameras.final_ba`` re-adjusts to the tracks in this run."""
         c = self.cfg.cameras
-        if c.final_ba == "none" or self.cam_opt is None or self.step < c.warmup:
+        if c.final_ba == "none" or self.cam_opt is None or self.step < c.warmup or self.mostly_lone:
             return False, False
         poses = c.poses and bool(self.cams.pose_free.any())
         focal = c.final_ba == "poses+focal" and c.focal and bool(self.cams.intr_free.any())
@@ -548,19 +551,22 @@ class Refiner:
             "reprojection_px": {"before": reprojection_errors(start)["mean"], "after": reprojection_errors(out)["mean"]},
             "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
             "focal_moved_pct": [float(v) for v in (100 * (cams.camera_intrinsics()[:, :2] / K0[:, :2] - 1)).abs().amax(1)],
-            "time_s": time.perf_counter() - t0,
         }
+        self.ba_s += time.perf_counter() - t0
 
     def fit_splats(self, steps: int) -> None:
         """``steps`` splat-only steps (cameras held) at the last step's schedule, images in the run's order."""
         t0 = time.perf_counter()
         last = self.cfg.optim.steps - 1
-        for _ in range(steps):
+        for k in range(steps):
             if not self.order:
                 self.order = torch.randperm(len(self.scene), generator=self.gen).tolist()
             self.train_step(last, self.order.pop(), splats_only=True)
+            if self.on_phase is not None:
+                self.on_phase("splats (cameras held)", k + 1, steps)
         if self.ba_report is not None:
-            self.ba_report.update(splat_steps=steps, splat_s=time.perf_counter() - t0)
+            self.ba_report["splat_steps"] = steps
+        self.ba_splats_s += time.perf_counter() - t0
 
     def request_stop(self) -> None:
         """Ask the loop to write a checkpoint and stop after the current step (signal-safe)."""
@@ -667,12 +673,14 @@ class Refiner:
             "gauge": {"scale": s, "rotation_deg": float(rotation_angle_deg(R[None])[0]),
                       "translation": float(torch.linalg.norm(t))},
             "iterations": self.cfg.optim.steps,
+            "mostly_lone_cameras": self.mostly_lone,  # then no restarts and no final_ba
             "splat_restarts": self.restart_steps,
             "final_ba": self.ba_report,
             "skipped_steps": self.skipped,
             "gaussians": len(self.splats),
             "conditioning_px_per_unit": self.hints,
-            "time_s": {"train": train_s, "camera_polish": self.polish_s, "camera_lm": self.lm_s},
+            "time_s": {"train": train_s, "camera_polish": self.polish_s, "camera_lm": self.lm_s,
+                       "final_ba": self.ba_s, "final_ba_splats": self.ba_splats_s},
             # the final pose Levenberg-Marquardt (cameras.lm_iterations): mean Huber loss of the
             # photometric residual over the images it moved, before and after (null: it did not run)
             "pose_lm": {"iterations": self.cfg.cameras.lm_iterations, "images": len(self.lm_costs),

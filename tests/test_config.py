@@ -349,11 +349,12 @@ def test_fox_experiment_loads_and_resolves_paths():
     n = exp.noise[0]
     assert (n.rot_deg, n.trans, n.focal, n.pp) == (1.0, 0.01, 0.03, 10.0)
     assert exp.seeds == [0, 1, 2]
-    assert [v.name for v in exp.variants] == ["default", "poses-only", "held-centres", "late-cameras"]
+    assert [v.name for v in exp.variants] == ["default", "poses-only", "photometric", "held-centres", "late-cameras"]
     assert exp.variant_config("default") == load_config(CONFIGS / "default.yaml")
     po = exp.variant_config("poses-only")
     ref = load_config(CONFIGS / "poses-only.yaml")
-    assert po.cameras == ref.cameras
+    assert po.cameras == ref.cameras and po.splats == ref.splats
+    assert exp.variant_config("photometric").cameras.final_ba == "none"
     held = exp.variant_config("held-centres")
     assert (held.splats.lr_means, held.cameras.warmup) == (0.0, 50)
     assert exp.variant_config("late-cameras").cameras.warmup == 300

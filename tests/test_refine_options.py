@@ -277,10 +277,13 @@ def test_a_lone_camera_holds_again_after_a_splat_restart(tmp_path_factory):
     assert not torch.equal(r.cams.camera_intrinsics().detach()[lone], K0[lone]), "held past its warm-up"
 
 
-def test_no_restarts_where_most_images_have_a_camera_of_their_own(tmp_path_factory):
-    cfg = apply_overrides(load_config(None), ["data.downscale=2", "splats.restart_at=[6]", "optim.steps=12"])
-    assert Refiner(_demo_with_lone_cameras(tmp_path_factory, count=8), cfg).restart_steps == [6]  # 8 of 16
-    assert Refiner(_demo_with_lone_cameras(tmp_path_factory, count=9), cfg).restart_steps == []
+def test_no_restarts_nor_final_ba_where_most_images_have_a_camera_of_their_own(tmp_path_factory):
+    cfg = apply_overrides(load_config(None), ["data.downscale=2", "splats.restart_at=[6]", "optim.steps=12", "cameras.warmup=2"])
+    half = Refiner(_demo_with_lone_cameras(tmp_path_factory, count=8), cfg)  # 8 of 16
+    most = Refiner(_demo_with_lone_cameras(tmp_path_factory, count=9), cfg)
+    assert half.restart_steps == [6] and most.restart_steps == []
+    half.step = most.step = cfg.optim.steps
+    assert half._final_ba_moves() == (True, True) and most._final_ba_moves() == (False, False)
 
 
 def test_restart_at_seeds_the_splats_afresh_and_keeps_the_cameras(tmp_path_factory):

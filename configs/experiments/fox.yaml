@@ -19,7 +19,10 @@ variants:
   - name: default
     set: []
   - name: poses-only
-    set: [cameras.focal=false, cameras.principal_point=false, cameras.polish_every=300, cameras.warmup=300]  # = configs/poses-only.yaml
+    set: [cameras.focal=false, cameras.principal_point=false, cameras.polish_every=300, cameras.warmup=300,
+          cameras.final_ba=none, "splats.restart_at=[]"]  # = configs/poses-only.yaml
+  - name: photometric   # the cameras as the photometric fit leaves them: no final bundle adjustment
+    set: [cameras.final_ba=none]
   - name: held-centres   # splat centres held at the SfM points, cameras start early (README: Accuracy)
     set: [splats.lr_means=0, cameras.warmup=50]
   - name: late-cameras   # the warm-up before 2026-12-16: 300 splat-only steps
