@@ -285,7 +285,9 @@ def _print_comparison(report: dict) -> None:
                  f"(points re-fitted to the cameras: {rp['before_retriangulated']['mean']:.3f} px -> "
                  f"{rp['after_retriangulated']['mean']:.3f} px)")
     ba = report.get("final_ba")
-    if ba:
+    if ba and "skipped" in ba:
+        lines.append(f"final bundle adjustment skipped: {ba['skipped']}")
+    elif ba:
         moved = "poses and focal lengths" if ba["focal"] else "poses"
         lines.append(f"final bundle adjustment ({moved} on the tracks, principal points held): "
                      f"{ba['reprojection_px']['before']:.3f} px -> {ba['reprojection_px']['after']:.3f} px, "

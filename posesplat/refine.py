@@ -506,8 +506,11 @@ class Refiner:
             self.lm_poses()
             self.elapsed = time.perf_counter() - t0
         if ba_poses or ba_focal:
+            t_ba = time.perf_counter()
             self.adjust_to_tracks(poses=ba_poses, focal=ba_focal)
-            self.fit_splats(cfg.cameras.final_ba_splat_steps)
+            self.ba_s += time.perf_counter() - t_ba
+            if "skipped" not in self.ba_report:
+                self.fit_splats(cfg.cameras.final_ba_splat_steps)
             self.elapsed = time.perf_counter() - t0
         return self.finish(self.elapsed)
 
@@ -526,16 +529,25 @@ class Refiner:
         points triangulated from these cameras, principal points and distortion held, fixed images
         and cameras held), then moved by the similarity that maps their centres back onto the
         current ones, so the splats' frame stays; records ``self.ba_report``."""
-        t0 = time.perf_counter()
         cams = self.cams
         rec = with_cameras(self.scene.reconstruction, viewmats=cams.export_viewmats(),
                            intrinsics=cams.export_intrinsics())
         fixed_images = [iid for k, iid in enumerate(cams.image_ids) if not bool(cams.pose_free[k, 0])]
         fixed_cameras = [cid for k, cid in enumerate(cams.camera_ids) if not bool(cams.intr_free[k, 0])]
         start = retriangulated(rec)
-        out = adjust_to_tracks(rec, poses=poses, focal=focal, constant_images=fixed_images, constant_cameras=fixed_cameras)
+        self.ba_report = {"mode": self.cfg.cameras.final_ba, "poses": poses, "focal": focal,
+                          "points": len(start.points3D)}
+        if not start.points3D:  # no track seen by two images from apart: nothing to adjust to
+            self.ba_report.update(poses=False, focal=False, skipped="no tracks")
+            return
+        out = adjust_to_tracks(start, poses=poses, focal=focal, constant_images=fixed_images,
+                               constant_cameras=fixed_cameras, triangulated=True)
         V0 = cams.viewmats()
         V = torch.stack([torch.from_numpy(image_pose(out, iid)) for iid in cams.image_ids])
+        f = focal_lengths(out, cams.camera_ids)
+        if not (bool(torch.isfinite(V).all()) and bool(torch.isfinite(f).all()) and bool((f > 0).all())):
+            self.ba_report.update(poses=False, focal=False, skipped="the adjustment gave non-finite cameras")
+            return
         if not fixed_images:  # else those images hold the frame already
             sim = umeyama(_centres(V).numpy(), _centres(V0).numpy())
             V = _apply_sim3(V, float(sim.scale), torch.as_tensor(sim.rotation), torch.as_tensor(sim.translation))
@@ -543,16 +555,13 @@ class Refiner:
         if poses:
             cams.set_viewmats(V)
         if focal:
-            cams.set_focal(focal_lengths(out, cams.camera_ids))
+            cams.set_focal(f)
         moved = rotation_angle_deg(cams.viewmats()[:, :3, :3] @ V0[:, :3, :3].transpose(1, 2))
-        self.ba_report = {
-            "mode": self.cfg.cameras.final_ba, "poses": poses, "focal": focal,
-            "points": len(start.points3D),
+        self.ba_report.update({
             "reprojection_px": {"before": reprojection_errors(start)["mean"], "after": reprojection_errors(out)["mean"]},
             "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
             "focal_moved_pct": [float(v) for v in (100 * (cams.camera_intrinsics()[:, :2] / K0[:, :2] - 1)).abs().amax(1)],
-        }
-        self.ba_s += time.perf_counter() - t0
+        })
 
     def fit_splats(self, steps: int) -> None:
         """``steps`` splat-only steps (cameras held) at the last step's schedule, images in the run's order."""

@@ -95,11 +95,12 @@ def retriangulated(rec: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
 
 
 def adjust_to_tracks(rec: pycolmap.Reconstruction, *, poses: bool = True, focal: bool = True,
-                     constant_images=(), constant_cameras=()) -> pycolmap.Reconstruction:
+                     constant_images=(), constant_cameras=(), triangulated: bool = False) -> pycolmap.Reconstruction:
     """A bundle adjustment of ``rec``'s poses (and focal lengths) on its tracks, the points
-    triangulated from its cameras first; principal points and distortion held, and the poses of
-    ``constant_images`` and the intrinsics of ``constant_cameras`` (ids)."""
-    return bundle_adjust(retriangulated(rec), poses=poses, focal=focal,
+    triangulated from its cameras first (``triangulated``: ``rec`` is :func:`retriangulated`
+    already); principal points and distortion held, and the poses of ``constant_images`` and the
+    intrinsics of ``constant_cameras`` (ids)."""
+    return bundle_adjust(rec if triangulated else retriangulated(rec), poses=poses, focal=focal,
                          constant_images=constant_images, constant_cameras=constant_cameras)
 
 

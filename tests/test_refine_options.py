@@ -322,3 +322,26 @@ def test_a_resumed_run_across_a_restart_ends_bit_for_bit_as_an_uninterrupted_one
     over = ["cameras.warmup=2", "splats.restart_at=[6]", "optim.steps=12", "rerun.enabled=false",
             "cameras.lm_iterations=0"]
     _resumed_ends_as_whole(tmp_path_factory, over, stop_after)
+
+
+def test_final_ba_without_tracks_leaves_the_cameras_and_says_so(tmp_path_factory, monkeypatch):
+    import pycolmap
+
+    import posesplat.refine as refine_module
+
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=2", "optim.steps=6", "rerun.enabled=false",
+                                         "cameras.lm_iterations=0"])
+    monkeypatch.setattr(refine_module, "retriangulated", lambda rec: pycolmap.Reconstruction())
+    fits = []
+    monkeypatch.setattr(r, "fit_splats", lambda steps: fits.append(steps))
+    seen, adjust = [], r.adjust_to_tracks
+
+    def watched(**kw):
+        seen.append(r.cams.viewmats().detach().clone())
+        adjust(**kw)
+        seen.append(r.cams.viewmats().detach().clone())
+
+    r.adjust_to_tracks = watched
+    ba = r.run().report["final_ba"]
+    assert ba["skipped"] == "no tracks" and not ba["poses"] and fits == []
+    assert torch.equal(seen[0], seen[1])
