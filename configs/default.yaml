@@ -14,7 +14,7 @@ splats:
   knn: 3                  # initial scale from the mean distance to this many nearest points
   strategy: 3dgs          # densification: 3dgs | mcmc | none
   densify_from: 200       # first step that densifies
-  densify_until: 2000     # last step that densifies (>= densify_from)
+  densify_until: 2500     # last step that densifies (>= densify_from); after the last restart too
   densify_every: 100      # densify every N steps
   grad_threshold_ndc: 0.0002  # densify where the mean 2D-mean gradient exceeds this (3DGS NDC units)
   prune_opacity: 0.005    # prune Gaussians fainter than this
@@ -23,10 +23,10 @@ splats:
   learn_background: true  # a learned constant colour behind the splats (sky, walls beyond the points)
   lr_means: 1.6e-4        # learning rates (>= 0)
   hold_means_until: 0     # splat centres held (lr 0) before this step: the cameras move against the SfM geometry
-  restart_at: [500, 1000, 1500]  # steps at which the splats start again from the SfM points, cameras kept:
-                          # splats grown on camera errors lock part of them in (fox: focal 0.14-0.38 %
-                          # left with three, 0.95-1.4 % without); [] = never; steps past the end are ignored;
-                          # none where most images have a camera of their own (only splats hold those)
+  restart_at: [500, 1000, 1500, 2000]  # steps at which the splats start again from the SfM points,
+                          # cameras kept: splats grown on camera errors lock part of them in (fox: principal
+                          # point 1.1-2.2 px off with four, 1.7-3.1 with three, 2.1-4.7 without); [] = never;
+                          # steps past the end are ignored; none where most images have a camera of their own
   lr_scales: 5.0e-3
   lr_quats: 1.0e-3
   lr_opacity: 5.0e-2

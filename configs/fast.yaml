@@ -11,7 +11,7 @@ splats:
   densify_until: 60
   densify_every: 20
   max_gaussians: 20000
-  restart_at: []          # the default's [500, 1000, 1500] are past this run's end
+  restart_at: []          # the default's [500, 1000, 1500, 2000] are past this run's end
 
 cameras:
   warmup: 20

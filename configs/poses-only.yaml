@@ -14,3 +14,4 @@ cameras:
 
 splats:
   restart_at: []  # the figures above were measured without the default's restarts
+  densify_until: 2000  # and with this (the default's 2500 serves its last restart)

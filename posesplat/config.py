@@ -111,7 +111,7 @@ class SplatsConfig:
     knn: int = 3
     strategy: Literal["3dgs", "mcmc", "none"] = "3dgs"
     densify_from: int = 200
-    densify_until: int = 2000
+    densify_until: int = 2500  # the splats of the last restart (2000) densify too
     densify_every: int = 100
     grad_threshold_ndc: float = 0.0002  # 3DGS units: |d loss / d mean2d| per NDC unit
     prune_opacity: float = 0.005
@@ -123,7 +123,7 @@ class SplatsConfig:
     # steps at which the splats start again from the SfM points (cameras, background, exposure kept):
     # splats grown on the input's camera errors lock part of them in; fresh ones let the cameras go on
     # (steps at or after optim.steps are ignored, as densify_until past the end is)
-    restart_at: list[int] = field(default_factory=lambda: [500, 1000, 1500])
+    restart_at: list[int] = field(default_factory=lambda: [500, 1000, 1500, 2000])
     lr_scales: float = 5e-3
     lr_quats: float = 1e-3
     lr_opacity: float = 5e-2

@@ -20,7 +20,7 @@ variants:
     set: []
   - name: poses-only
     set: [cameras.focal=false, cameras.principal_point=false, cameras.polish_every=300, cameras.warmup=300,
-          cameras.final_ba=none, "splats.restart_at=[]"]  # = configs/poses-only.yaml
+          cameras.final_ba=none, "splats.restart_at=[]", splats.densify_until=2000]  # = configs/poses-only.yaml
   - name: photometric   # the cameras as the photometric fit leaves them: no final bundle adjustment
     set: [cameras.final_ba=none]
   - name: held-centres   # splat centres held at the SfM points, cameras start early (README: Accuracy)
