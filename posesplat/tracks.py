@@ -15,7 +15,7 @@ import pycolmap
 import torch
 
 from .metrics import bundle_adjust
-from .scene import image_pose, pinhole_intrinsics
+from .scene import all_observations, image_pose, pinhole_intrinsics
 
 
 @dataclass(frozen=True)
@@ -35,22 +35,19 @@ class Tracks:
     @classmethod
     def from_reconstruction(cls, rec: pycolmap.Reconstruction) -> "Tracks":
         image_ids = sorted(rec.reg_image_ids())
-        seen: dict[int, int] = {}
-        for iid in image_ids:
-            for p in rec.image(iid).points2D:
-                if p.has_point3D():
-                    seen[p.point3D_id] = seen.get(p.point3D_id, 0) + 1
-        kept = sorted(pid for pid, n in seen.items() if n >= 2)
-        row = {pid: k for k, pid in enumerate(kept)}
+        obs = all_observations(rec, image_ids)  # image id -> (xyz, uv, point ids)
+        ids, counts = np.unique(np.concatenate([obs[iid][2] for iid in image_ids] + [np.zeros(0, np.uint64)]),
+                                return_counts=True)
+        kept = ids[counts >= 2]  # sorted
         points, rays = [], []
         for iid in image_ids:
-            img = rec.image(iid)
-            obs = [(row[p.point3D_id], p.xy) for p in img.points2D if p.has_point3D() and p.point3D_id in row]
-            xy = np.array([o[1] for o in obs], dtype=np.float64).reshape(-1, 2)
-            ray = np.asarray(rec.camera(img.camera_id).cam_from_img(xy), dtype=np.float64).reshape(-1, 2)
-            points.append(torch.tensor([o[0] for o in obs], dtype=torch.long))
+            _, uv, pid = obs[iid]
+            mask = np.isin(pid, kept)
+            xy = np.ascontiguousarray(uv[mask], dtype=np.float64).reshape(-1, 2)
+            ray = np.asarray(rec.camera(rec.image(iid).camera_id).cam_from_img(xy), dtype=np.float64).reshape(-1, 2)
+            points.append(torch.from_numpy(np.searchsorted(kept, pid[mask]).astype(np.int64)))
             rays.append(torch.from_numpy(ray))
-        return cls(image_ids, np.array(kept, dtype=np.uint64), points, rays)
+        return cls(image_ids, kept.astype(np.uint64), points, rays)
 
 
 @torch.no_grad()
