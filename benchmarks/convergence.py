@@ -3,7 +3,7 @@
 
 ``refine-cameras eval`` scores the end of a run; this scores it every ``--every`` steps (median
 rotation error in degrees, median translation error in scene sizes, focal error in %, principal-point
-error in full-resolution pixels, after a Sim(3) alignment of the camera centres, as ``eval``), beside
+error in full-resolution pixels and its signed per-axis offset, after a Sim(3) alignment of the camera centres, as ``eval``), beside
 the mean training PSNR of those steps and the number of Gaussians. It tells a run that stalls from a
 run that is still converging when its steps run out. Prints one JSON object per line.
 
@@ -43,7 +43,9 @@ class Scorer:
         cams = refiner.cams
         pred = with_cameras(self.model, viewmats=cams.export_viewmats(), intrinsics=cams.export_intrinsics())
         errors = pose_errors(pred, self.reference)
-        return {k: errors[k]["median"] for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px")}
+        row = {k: errors[k]["median"] for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px")}
+        row["pp_dx_px"], row["pp_dy_px"] = errors["pp_offset_px"]  # signed: which way the pp is off
+        return row
 
 
 def main() -> None:

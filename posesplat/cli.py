@@ -462,6 +462,8 @@ def errors_markdown(err: dict) -> str:
     c = err["common_rotation"]
     rows.append(f"| rotation without the common turn (deg) | {c['rotation_deg_without_common']['mean']:.4g} | "
                 f"{c['rotation_deg_without_common']['median']:.4g} | {c['rotation_deg_without_common']['max']:.4g} |")
+    dx, dy = err["pp_offset_px"]
+    rows.append(f"| principal point offset, median (px) | | ({dx:.3g}, {dy:.3g}) | |")
     rows.append(f"\nimages: {err['num_images']}, under 0.1 deg: {100 * r['frac_below_0.1deg']:.0f}%, "
                 f"under 1 deg: {100 * r['frac_below_1deg']:.0f}%; the turn all cameras share in their own "
                 f"frames: {math.hypot(*c['deg'][:2]):.3g} deg of tilt/pan, which makes up for a principal point "

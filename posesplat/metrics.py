@@ -131,9 +131,10 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
 
     Images are matched by name (registered images only; at least 3 needed). Returns a
     JSON-serialisable dict: ``num_images``, ``scene_size``, ``sim3``, ``unmatched`` (names in one
-    model only), ``per_image`` (name -> rotation_deg, translation_rel, focal_pct, pp_px),
-    and aggregates ``rotation_deg`` (mean, median, max, frac_below_0.1deg, frac_below_1deg),
-    ``translation_rel``, ``focal_pct``, ``pp_px`` (mean, median, max).
+    model only), ``per_image`` (name -> rotation_deg, translation_rel, focal_pct, pp_px,
+    pp_offset_px), and aggregates ``rotation_deg`` (mean, median, max, frac_below_0.1deg,
+    frac_below_1deg), ``translation_rel``, ``focal_pct``, ``pp_px`` (mean, median, max) and
+    ``pp_offset_px`` (the per-axis median of pred's cx, cy minus ref's, full-resolution pixels).
     """
     pred_by_name = {pred.image(i).name: i for i in pred.reg_image_ids()}
     ref_by_name = {ref.image(i).name: i for i in ref.reg_image_ids()}
@@ -147,7 +148,7 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
     size = scene_scale(cr)
     aligned = sim.apply(cp)
     per_image = {}
-    rot, trans, foc, pp, vecs, Ks = [], [], [], [], [], []
+    rot, trans, foc, pp, offsets, vecs, Ks = [], [], [], [], [], [], []
     for k, name in enumerate(names):
         Rp = pred.image(pid[k]).cam_from_world().rotation.matrix()
         Rr = ref.image(rid[k]).cam_from_world().rotation.matrix()
@@ -162,8 +163,11 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
             sx, sy = cam_r.width / cam_p.width, cam_r.height / cam_p.height
             Kp = Kp * np.array([sx, sy, sx, sy])
         f_err = float(100 * max(abs(Kp[0] / Kr[0] - 1), abs(Kp[1] / Kr[1] - 1)))
-        p_err = float(math.hypot(Kp[2] - Kr[2], Kp[3] - Kr[3]))
-        per_image[name] = {"rotation_deg": r_err, "translation_rel": t_err, "focal_pct": f_err, "pp_px": p_err}
+        offset = [float(Kp[2] - Kr[2]), float(Kp[3] - Kr[3])]
+        p_err = float(math.hypot(*offset))
+        per_image[name] = {"rotation_deg": r_err, "translation_rel": t_err, "focal_pct": f_err, "pp_px": p_err,
+                           "pp_offset_px": offset}
+        offsets.append(offset)
         rot.append(r_err)
         trans.append(t_err)
         foc.append(f_err)
@@ -177,6 +181,7 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
         "translation_rel": _stats(trans),
         "focal_pct": _stats(foc),
         "pp_px": _stats(pp),
+        "pp_offset_px": [float(v) for v in np.median(np.array(offsets), axis=0)],
         "common_rotation": _common_rotation(np.array(vecs), np.array(Ks)),
         "per_image": per_image,
     }

@@ -107,6 +107,8 @@ def test_pose_errors_fox_vs_instant_ngp(fox):
     assert e2["rotation_deg"]["median"] == pytest.approx(e["rotation_deg"]["median"], rel=1e-6)
     # principal point (540, 960) vs (554.558, 965.268); focal 1375.49/1374.90 vs 1375.52/1374.49
     assert e["pp_px"]["median"] == pytest.approx(math.hypot(14.558, 5.268), abs=0.01)
+    np.testing.assert_allclose(e["pp_offset_px"], [540.0 - 554.558, 960.0 - 965.268], atol=0.01)  # signed: pred - ref
+    np.testing.assert_allclose(e2["pp_offset_px"], [554.558 - 540.0, 965.268 - 960.0], atol=0.01)
     assert e["focal_pct"]["max"] == pytest.approx(100 * (1374.9044682053996 / 1374.49 - 1), rel=1e-3)
 
 
