@@ -36,5 +36,6 @@ def test_eval_scores_against_a_reference_of_cameras_only(tmp_path, capsys):
     assert cli.main_eval([str(FOX / "reference_ngp"), str(FOX / "sparse" / "0"), "--json", str(out)]) == 0
     md = capsys.readouterr().out
     assert "rotation without the common turn" in md and "makes up for a principal point" in md
+    assert "| principal point offset, median (px) | | (14.6, 5.27) | |" in md  # (554.6, 965.3) - (540, 960)
     err = json.loads(out.read_text())
     assert err["num_images"] == 50 and err["common_rotation"]["rotation_deg_without_common"]["median"] < 0.05

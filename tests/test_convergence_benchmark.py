@@ -36,6 +36,7 @@ def test_scorer_agrees_with_eval(demo):
     for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px"):
         assert want[k]["median"] > 0, k
         assert got[k] == pytest.approx(want[k]["median"], rel=1e-6, abs=1e-9), k
+    assert [got["pp_dx_px"], got["pp_dy_px"]] == pytest.approx(want["pp_offset_px"], rel=1e-6, abs=1e-9)
 
 
 def test_scorer_is_zero_on_the_reference_and_moves_with_a_camera(demo):
@@ -49,3 +50,10 @@ def test_scorer_is_zero_on_the_reference_and_moves_with_a_camera(demo):
         cams.log_focal_delta += 0.01  # +1 % focal on every camera
     moved = score(SimpleNamespace(cams=cams))
     assert moved["focal_pct"] == pytest.approx(100 * (torch.e ** 0.01 - 1), rel=1e-6)
+    assert moved["pp_dx_px"] == pytest.approx(0.0, abs=1e-6)
+    with torch.no_grad():  # the principal point 3 px left and 2 px down (units of W, H) on every camera
+        cams.pp_delta += torch.tensor([-3.0, 2.0], dtype=torch.float64) / torch.tensor(
+            [[c.width, c.height] for c in ref.cameras.values()], dtype=torch.float64) / cams.pp_unit
+    moved = score(SimpleNamespace(cams=cams))
+    assert (moved["pp_dx_px"], moved["pp_dy_px"]) == pytest.approx((-3.0, 2.0), abs=1e-6)
+    assert moved["pp_px"] == pytest.approx(13 ** 0.5, abs=1e-6)
