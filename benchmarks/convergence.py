@@ -3,8 +3,9 @@
 
 ``refine-cameras eval`` scores the end of a run; this scores it every ``--every`` steps (median
 rotation error in degrees, median translation error in scene sizes, focal error in %, principal-point
-error in full-resolution pixels and its signed per-axis offset, after a Sim(3) alignment of the camera centres, as ``eval``), beside
-the mean training PSNR of those steps and the number of Gaussians. It tells a run that stalls from a
+error in full-resolution pixels and its signed per-axis offset ``pp_dx_px``, ``pp_dy_px``, after a
+Sim(3) alignment of the camera centres, as ``eval``), beside the mean training PSNR of those steps
+and the number of Gaussians. It tells a run that stalls from a
 run that is still converging when its steps run out. Prints one JSON object per line.
 
 usage: python benchmarks/convergence.py PERTURBED IMAGES REFERENCE [--every 100] [--set key=value ...]
