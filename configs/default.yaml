@@ -60,6 +60,7 @@ cameras:
                           # principal points held where the photometric fit put them; none | poses | poses+focal;
                           # not where most images have a camera of their own (their intrinsics are too loose)
   final_ba_splat_steps: 300  # splat-only steps after it, cameras held, so the splats fit the adjusted cameras
+                          # (fox: 23.5 dB; 600 steps 23.7, 1200 23.9, each 300 about a minute on 2 cores)
 
 optim:
   steps: 3000             # optimisation steps (> 0)
