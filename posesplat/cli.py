@@ -472,7 +472,17 @@ def errors_markdown(err: dict) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        rc = _dispatch(list(sys.argv[1:] if argv is None else argv))
+        sys.stdout.flush()  # a reader that left early shows here, not in the interpreter's exit
+        return rc
+    except BrokenPipeError:  # `refine-cameras eval ... | head`: the reader left early
+        # point stdout at /dev/null so the interpreter's last flush does not fail a second time
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+
+
+def _dispatch(argv: list[str]) -> int:
     if argv and argv[0] == "perturb":
         return main_perturb(argv[1:])
     if argv and argv[0] == "eval":

@@ -39,3 +39,20 @@ def test_eval_scores_against_a_reference_of_cameras_only(tmp_path, capsys):
     assert "| principal point offset, median (px) | | (14.6, 5.27) | |" in md  # (554.6, 965.3) - (540, 960)
     err = json.loads(out.read_text())
     assert err["num_images"] == 50 and err["common_rotation"]["rotation_deg_without_common"]["median"] < 0.05
+
+
+def test_a_reader_that_leaves_early_gets_no_traceback(tmp_path):
+    """`refine-cameras eval ... | head`: the pipe is closed before the table is written. The command
+    ends quietly (exit 1) instead of printing a BrokenPipeError traceback."""
+    import subprocess
+    import sys
+
+    from posesplat.demo import make_demo
+
+    demo = make_demo(tmp_path / "demo")
+    p = subprocess.Popen([sys.executable, "-m", "posesplat.cli", "eval", str(demo / "sparse" / "0"),
+                          str(demo / "reference" / "0")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # before the interpreter has even started: its write must fail
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 1, err
+    assert err == ""
