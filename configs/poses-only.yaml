@@ -1,4 +1,6 @@
 # Refine the poses only; every camera's fx, fy, cx, cy stay as COLMAP has them.
+# Slower than the default: no restarts, so the splats grow to ~146 k on fox, plus the polish and the
+# LM (fox, 50 photos: 17 min 32 s at 2 threads, against 7.6 min for the default).
 # Merged over the defaults (configs/default.yaml).
 cameras:
   poses: true
