@@ -2,7 +2,7 @@
 
     refine-cameras MODEL --images IMAGES --out OUT [--config C] [--set key=value ...]
     refine-cameras --demo [--out OUT]
-    refine-cameras perturb MODEL --out NOISY --rot-deg R --trans T --focal F --pp P --seed S
+    refine-cameras perturb MODEL --out NOISY --rot-deg R --trans T --focal F --pp P --seed S [--points retriangulate]
     refine-cameras eval PRED REF [--json J] [--md M] [--plot P]
     refine-cameras experiment configs/experiments/NAME.yaml
     refine-cameras view OUT
@@ -378,7 +378,8 @@ def _is_user_error(e: BaseException) -> bool:
 
 
 def main_perturb(argv: Sequence[str]) -> int:
-    from .metrics import perturb
+    from .config import NoiseSpec
+    from .experiment import perturbed_model
     from .scene import load_model
 
     p = argparse.ArgumentParser(prog="refine-cameras perturb", description="Write a perturbed copy of a model.")
@@ -389,12 +390,14 @@ def main_perturb(argv: Sequence[str]) -> int:
     p.add_argument("--focal", type=float, default=0.0, help="focal factor - 1 (0.03 = +3%%)")
     p.add_argument("--pp", type=float, default=0.0, help="principal point offset (pixels)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--points", choices=("keep", "retriangulate"), default="keep",
+                   help="keep the points as they are (default), or triangulate them from the perturbed cameras")
     p.add_argument("--debug", action="store_true")
     a = p.parse_args(argv)
     try:
         rec, fmt = load_model(a.model)
-        noisy = perturb(rec, a.rot_deg, a.trans, a.focal, a.pp, a.seed)
-        write_model(noisy, Path(a.out), fmt)
+        noise = NoiseSpec(rot_deg=a.rot_deg, trans=a.trans, focal=a.focal, pp=a.pp, points=a.points)
+        write_model(perturbed_model(rec, noise, a.seed), Path(a.out), fmt)
         return 0
     except InputError as e:
         if a.debug:

@@ -346,6 +346,10 @@ class NoiseSpec:
     trans: float = 0.0  # translation noise, scene units
     focal: float = 0.0  # relative focal noise (0.03 = 3 %)
     pp: float = 0.0  # principal-point noise, pixels
+    # the perturbed model's points: the input's as they are (they still agree with the unperturbed
+    # cameras, and the splats start from them), or triangulated from the perturbed cameras, as a
+    # model whose points came from its own cameras would have them
+    points: Literal["keep", "retriangulate"] = "keep"
 
 
 @dataclass

@@ -2,7 +2,8 @@
 
 An experiment (``posesplat.config.load_experiment``) is the grid scenes x noise levels x seeds x
 variants. For each (scene, noise level, seed) the scene's model is perturbed
-(``posesplat.metrics.perturb`` with that seed) into::
+(``posesplat.metrics.perturb`` with that seed; with ``points: retriangulate`` its points are then
+triangulated from the perturbed cameras) into::
 
     OUT/<scene>/<noise-tag>/seed<k>/noisy/          the perturbed model (same format as the input)
 
@@ -12,7 +13,8 @@ unperturbed model as the reference) into::
     OUT/<scene>/<noise-tag>/seed<k>/<variant>/      sparse/0, splats.ply, report.json, config.yaml
 
 A cell's errors are ``pose_errors(noisy, original)`` (before) and ``pose_errors(refined,
-original)`` (after). ``<noise-tag>`` spells the level, e.g. ``rot1_trans0.01_focal0.03_pp10``.
+original)`` (after). ``<noise-tag>`` spells the level, e.g. ``rot1_trans0.01_focal0.03_pp10``
+(``..._pp10_retriangulate`` for re-triangulated points).
 
 Resuming: a cell whose ``report.json`` exists is reused, not rerun (a cell is published atomically,
 so an interrupted run leaves none half-written); a noisy model that exists is reused too (the
@@ -95,8 +97,9 @@ class Cell:
 
 def noise_tag(noise) -> str:
     """A folder name for a noise level, e.g. ``rot1_trans0.01_focal0.03_pp10``."""
-    return "_".join(f"{k}{getattr(noise, a):g}" for k, a in
-                    (("rot", "rot_deg"), ("trans", "trans"), ("focal", "focal"), ("pp", "pp")))
+    tag = "_".join(f"{k}{getattr(noise, a):g}" for k, a in
+                   (("rot", "rot_deg"), ("trans", "trans"), ("focal", "focal"), ("pp", "pp")))
+    return tag if noise.points == "keep" else f"{tag}_{noise.points}"
 
 
 def plan(exp, seeds: Optional[Sequence[int]] = None) -> list[Cell]:
@@ -200,15 +203,22 @@ class _Models:
 def _ensure_noisy(cell: Cell, models: _Models) -> bool:
     """Write the cell's perturbed model unless it exists; returns whether it was written."""
     from .cli import write_model
-    from .metrics import perturb
 
     if cell.noisy_dir.is_dir() and any(cell.noisy_dir.iterdir()):
         return False
     rec, fmt = models.load(Path(cell.scene.model))
-    n = cell.noise
-    noisy = perturb(rec, n.rot_deg, n.trans, n.focal, n.pp, cell.seed)
-    write_model(noisy, cell.noisy_dir, fmt)
+    write_model(perturbed_model(rec, cell.noise, cell.seed), cell.noisy_dir, fmt)
     return True
+
+
+def perturbed_model(rec, noise, seed: int):
+    """:func:`posesplat.metrics.perturb` of ``rec`` at a :class:`NoiseSpec` level, its points then
+    re-triangulated from the perturbed cameras if ``noise.points`` says so."""
+    from .metrics import perturb
+    from .tracks import retriangulated
+
+    noisy = perturb(rec, noise.rot_deg, noise.trans, noise.focal, noise.pp, seed)
+    return retriangulated(noisy) if noise.points == "retriangulate" else noisy
 
 
 def _row(cell: Cell, before: dict, after: dict, report: dict) -> dict:

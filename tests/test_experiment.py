@@ -210,6 +210,46 @@ def test_plan_layout(demo, tmp_path):
     assert [c.seed for c in plan(exp, [2])] == [2, 2, 2, 2]
 
 
+def test_retriangulated_points_agree_with_the_perturbed_cameras(demo, tmp_path):
+    """``points: retriangulate``: the perturbed model's points come from its own cameras, so its
+    tracks reproject far better than with the points kept from the unperturbed model; a model of
+    its own tag; the CLI's ``perturb --points`` writes the same model."""
+    from posesplat.config import NoiseSpec
+    from posesplat.experiment import perturbed_model
+    from posesplat.metrics import reprojection_errors
+
+    ref = load_model(demo / "reference" / "0")[0]
+    kept = perturbed_model(ref, NoiseSpec(rot_deg=1.0, trans=0.01, focal=0.03, pp=5), seed=0)
+    noise = NoiseSpec(rot_deg=1.0, trans=0.01, focal=0.03, pp=5, points="retriangulate")
+    retri = perturbed_model(ref, noise, seed=0)
+    assert noise_tag(noise) == "rot1_trans0.01_focal0.03_pp5_retriangulate"
+    for iid in ref.reg_image_ids():  # the same cameras: only the points differ
+        assert (kept.image(iid).cam_from_world().matrix() == retri.image(iid).cam_from_world().matrix()).all()
+    common = [pid for pid in retri.points3D if pid in ref.points3D]
+    assert len(common) > 0.9 * ref.num_points3D()
+    moved = max(abs(retri.points3D[p].xyz - ref.points3D[p].xyz).max() for p in common)
+    assert moved > 1e-3
+    err_kept, err_retri = reprojection_errors(kept)["mean"], reprojection_errors(retri)["mean"]
+    assert err_retri < 0.8 * err_kept, (err_kept, err_retri)
+    # unperturbed: the triangulation gives the SfM points back, to about their reprojection error
+    same = perturbed_model(ref, NoiseSpec(points="retriangulate"), seed=0)
+    assert reprojection_errors(same)["mean"] < reprojection_errors(ref)["mean"] + 0.05
+    out = tmp_path / "noisy"
+    assert cli.main(["perturb", str(demo / "reference" / "0"), "--out", str(out), "--rot-deg", "1",
+                     "--trans", "0.01", "--focal", "0.03", "--pp", "5", "--points", "retriangulate"]) == 0
+    written = load_model(out)[0]
+    assert written.num_points3D() == retri.num_points3D()
+    assert all((written.points3D[p].xyz == retri.points3D[p].xyz).all() for p in retri.points3D)
+
+
+def test_noise_points_must_be_keep_or_retriangulate(tmp_path, capsys):
+    p = tmp_path / "e.yaml"
+    p.write_text(EXPERIMENT.replace("pp: 5}", "pp: 5, points: fresh}"))
+    assert cli.main(["experiment", str(p), "--dry-run"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "noise[0].points" in err and "fresh" in err, err
+
+
 # ------------------------------------------------------------------------------------------------
 # plots
 # ------------------------------------------------------------------------------------------------

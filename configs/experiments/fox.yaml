@@ -10,7 +10,7 @@ scenes:
     model: ../../../shared/data/fox/sparse/0
     images: ../../../shared/data/fox/images
 
-noise:
+noise:   # a level may add `points: retriangulate`: the points triangulated from the perturbed cameras
   - {rot_deg: 1.0, trans: 0.01, focal: 0.03, pp: 10}
 
 seeds: [0, 1, 2]
