@@ -63,8 +63,8 @@ _FRACS = ("frac_below_0.1deg", "frac_below_1deg")
 
 #: The columns of results.csv, in order.
 COLUMNS = (
-    ["scene", "noise_tag", "noise_rot_deg", "noise_trans", "noise_focal", "noise_pp", "seed", "variant",
-     "num_images"]
+    ["scene", "noise_tag", "noise_rot_deg", "noise_trans", "noise_focal", "noise_pp", "noise_points", "seed",
+     "variant", "num_images"]
     + [f"{when}_{m}_{stat}" for when in ("before", "after") for m in _METRICS for stat in ("median", "mean")]
     + [f"{when}_rotation_{f}" for when in ("before", "after") for f in _FRACS]
     + ["psnr_before", "psnr_after", "wall_s"]
@@ -224,7 +224,7 @@ def perturbed_model(rec, noise, seed: int):
 def _row(cell: Cell, before: dict, after: dict, report: dict) -> dict:
     n = cell.noise
     row = {"scene": cell.scene.name, "noise_tag": cell.tag, "noise_rot_deg": n.rot_deg, "noise_trans": n.trans,
-           "noise_focal": n.focal, "noise_pp": n.pp, "seed": cell.seed, "variant": cell.variant,
+           "noise_focal": n.focal, "noise_pp": n.pp, "noise_points": n.points, "seed": cell.seed, "variant": cell.variant,
            "num_images": after["num_images"]}
     for when, err in (("before", before), ("after", after)):
         for m in _METRICS:

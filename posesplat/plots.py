@@ -130,16 +130,26 @@ def plot_before_after(cells: Sequence[tuple[str, Mapping, Mapping]], path, *, ma
     return _save(fig, path)
 
 
+_LEVEL_KEYS = ("rot_deg", "trans", "focal", "pp", "points")
+
+
+def _level(row: Mapping) -> tuple:
+    """A result row's noise level (rows written before ``noise_points`` existed kept the points)."""
+    return (row["noise_rot_deg"], row["noise_trans"], row["noise_focal"], row["noise_pp"],
+            row.get("noise_points", "keep"))
+
+
 def _noise_axis(levels: Sequence[Mapping]) -> tuple[list[float], list[str], str, bool]:
     """x positions, tick labels, axis label and whether the axis is numeric for noise levels."""
-    keys = ("rot_deg", "trans", "focal", "pp")
-    varying = [k for k in keys if len({lv[k] for lv in levels}) > 1]
-    if len(varying) == 1:
+    varying = [k for k in _LEVEL_KEYS if len({lv[k] for lv in levels}) > 1]
+    if len(varying) == 1 and varying[0] != "points":
         k = varying[0]
         xs = [float(lv[k]) for lv in levels]
         return xs, [f"{x:g}" for x in xs], f"noise {k}", True
     xs = list(range(len(levels)))
-    ticks = ["\n".join(f"{k} {lv[k]:g}" for k in keys if lv[k]) or "none" for lv in levels]
+    ticks = ["\n".join([f"{k} {lv[k]:g}" for k in _LEVEL_KEYS[:4] if lv[k]]
+                       + ([f"points {lv['points']}"] if lv["points"] != "keep" else [])) or "none"
+             for lv in levels]
     return [float(x) for x in xs], ticks, "noise level", False
 
 
@@ -147,7 +157,8 @@ def plot_errors_vs_noise(rows: Sequence[Mapping], path, *, metrics=METRICS) -> P
     """Errors against noise level per variant, one figure row per scene, one column per metric.
 
     ``rows`` are experiment result rows (see ``posesplat.experiment``): each needs ``scene``,
-    ``variant``, ``seed``, ``noise_rot_deg``, ``noise_trans``, ``noise_focal``, ``noise_pp`` and,
+    ``variant``, ``seed``, ``noise_rot_deg``, ``noise_trans``, ``noise_focal``, ``noise_pp`` (and
+    ``noise_points``, "keep" where absent) and,
     for each metric key ``m``, ``before_m_median`` and ``after_m_median``. Plotted: the median over
     seeds of the per-cell median, with bars from the smallest to the largest seed. If only one
     noise parameter varies it is the x axis; otherwise the levels are evenly spaced and labelled.
@@ -162,16 +173,14 @@ def plot_errors_vs_noise(rows: Sequence[Mapping], path, *, metrics=METRICS) -> P
     palette = ["#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#bcbd22"]
     for si, scene in enumerate(scenes):
         srows = [r for r in rows if r["scene"] == scene]
-        levels = list(dict.fromkeys((r["noise_rot_deg"], r["noise_trans"], r["noise_focal"], r["noise_pp"])
-                                    for r in srows))
-        level_dicts = [dict(zip(("rot_deg", "trans", "focal", "pp"), lv)) for lv in levels]
+        levels = list(dict.fromkeys(_level(r) for r in srows))
+        level_dicts = [dict(zip(_LEVEL_KEYS, lv)) for lv in levels]
         xs, ticks, xlabel, numeric = _noise_axis(level_dicts)
 
         def series(filter_rows, key):
             med, lo, hi = [], [], []
             for lv in levels:
-                v = [float(r[key]) for r in filter_rows
-                     if (r["noise_rot_deg"], r["noise_trans"], r["noise_focal"], r["noise_pp"]) == lv]
+                v = [float(r[key]) for r in filter_rows if _level(r) == lv]
                 v = [x for x in v if math.isfinite(x)]
                 med.append(float(np.median(v)) if v else math.nan)
                 lo.append(min(v) if v else math.nan)
@@ -182,8 +191,7 @@ def plot_errors_vs_noise(rows: Sequence[Mapping], path, *, metrics=METRICS) -> P
             ax = axes[si][mi]
             plotted = []
             # the input errors do not depend on the variant: one dashed line from all rows
-            before_rows = {(r["noise_rot_deg"], r["noise_trans"], r["noise_focal"], r["noise_pp"], r["seed"]): r
-                           for r in srows}.values()
+            before_rows = {(*_level(r), r["seed"]): r for r in srows}.values()
             med, lo, hi = series(list(before_rows), f"before_{m}_median")
             ax.errorbar(xs, med, yerr=[med - lo, hi - med], color="k", ls="--", marker="x", capsize=3,
                         label="before (input)")

@@ -9,10 +9,10 @@ import torch
 
 def look_at(eye, target, up=(0.0, -1.0, 0.0), dtype=torch.float64) -> torch.Tensor:
     """World-to-camera [4,4] (OpenCV axes) of a camera at eye looking at target."""
-    eye = torch.tensor(eye, dtype=torch.float64)
-    z = torch.tensor(target, dtype=torch.float64) - eye
+    eye = torch.as_tensor(eye, dtype=torch.float64)
+    z = torch.as_tensor(target, dtype=torch.float64) - eye
     z = z / z.norm()
-    x = torch.linalg.cross(torch.tensor(up, dtype=torch.float64), z)
+    x = torch.linalg.cross(torch.as_tensor(up, dtype=torch.float64), z)
     x = x / x.norm()
     y = torch.linalg.cross(z, x)
     R = torch.stack([x, y, z])

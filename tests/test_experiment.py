@@ -81,8 +81,9 @@ def test_results_files(experiment):
     assert [(r["scene"], r["seed"], r["variant"]) for r in rows] == [("demo", "0", "full"), ("demo", "0", "poses-only")]
     for r in rows:
         assert r["noise_tag"] == "rot1_trans0.01_focal0.03_pp5" and float(r["noise_pp"]) == 5
+        assert r["noise_points"] == "keep"
         assert int(r["num_images"]) == 16
-        for c in COLUMNS[9:]:
+        for c in COLUMNS[COLUMNS.index("num_images"):]:
             assert math.isfinite(float(r[c])), c
         assert 0 < float(r["wall_s"]) < 120
     # the cells' folders
@@ -288,6 +289,18 @@ def test_plot_errors_vs_noise_levels(tmp_path):
         r["noise_pp"] = 4 * r["noise_rot_deg"]
     plot_errors_vs_noise(rows, tmp_path / "m.png")
     _png(tmp_path / "m.png")
+
+
+def test_noise_levels_that_differ_in_their_points_are_kept_apart():
+    from posesplat.plots import _level, _noise_axis
+
+    kept = {"noise_rot_deg": 1.0, "noise_trans": 0.01, "noise_focal": 0.03, "noise_pp": 10.0}
+    retri = dict(kept, noise_points="retriangulate")
+    assert _level(kept) == _level(dict(kept, noise_points="keep")) != _level(retri)
+    levels = [dict(zip(("rot_deg", "trans", "focal", "pp", "points"), _level(r))) for r in (kept, retri)]
+    xs, ticks, _, numeric = _noise_axis(levels)
+    assert xs == [0.0, 1.0] and not numeric
+    assert "points retriangulate" in ticks[1] and "points" not in ticks[0]
 
 
 def test_eval_plot_option(demo, tmp_path):
