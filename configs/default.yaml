@@ -72,6 +72,7 @@ optim:
   coarse_to_fine_switch: []   # [] = equal parts of the steps, one per factor; else the steps at
                               # which each next factor starts, e.g. [300, 900] for [4, 2, 1]
   exposure: false         # per-image affine colour compensation
+  mask_invalid: false     # leave the undistorted photos' margins (filled from outside the photo) out of the loss
   seed: 0
   threads: 0              # kernel threads; 0 = all cores
 

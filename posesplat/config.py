@@ -228,6 +228,7 @@ class OptimConfig:
     # [] = equal parts of the steps; else the steps at which each next level starts
     coarse_to_fine_switch: list[int] = field(default_factory=list)
     exposure: bool = False  # per-image affine colour compensation
+    mask_invalid: bool = False  # leave the undistorted photos' margins filled from outside the photo out of the loss
     seed: int = 0
     threads: int = 0  # 0 = all cores
 

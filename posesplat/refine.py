@@ -46,11 +46,18 @@ class RefineResult:
     report: dict = field(default_factory=dict)
 
 
-def _ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Mean SSIM of two [H,W,3] images (kornia, 11x11 Gaussian window)."""
+_SSIM_WINDOW = 11
+
+
+def _ssim(a: torch.Tensor, b: torch.Tensor, weights: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Mean SSIM of two [H,W,3] images (kornia, 11x11 Gaussian window); with ``weights`` [H,W,1]
+    the weighted mean of its map."""
     from kornia.metrics import ssim
 
-    return ssim(a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None], 11).mean()
+    m = ssim(a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None], _SSIM_WINDOW)
+    if weights is None:
+        return m.mean()
+    return (m[0].permute(1, 2, 0) * weights).sum() / (weights.sum() * m.shape[1])
 
 
 def _centres(V: torch.Tensor) -> torch.Tensor:
@@ -177,6 +184,7 @@ class Refiner:
                                            generator=self.gen)
         else:
             self.densifier = None
+        self._weight_cache: dict = {}  # (camera id, pyramid factor) -> the loss's pixel weights
         self.step = 0
         self.elapsed = 0.0
         self.order: list[int] = []
@@ -240,11 +248,39 @@ class Refiner:
             img = img @ E[:, :3].T + E[:, 3]
         return out, target, img
 
-    def _loss(self, img: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    def _weights(self, index: int, factor: int, size: tuple[int, int]):
+        """(L1, SSIM) pixel weights [h,w,1] of image ``index`` at a pyramid factor, or None where its
+        camera is not undistorted: 0 where the undistorted photo is (partly) filled from outside
+        the photo (its black margin), and for SSIM also where its window reaches such a pixel."""
+        cam = self.scene.camera_of(index)
+        if not (cam.distorted and self.cfg.optim.mask_invalid):
+            return None
+        key = (cam.camera_id, factor)
+        if key not in self._weight_cache:
+            mask = self.scene.valid_mask(cam.camera_id)[None, None]
+            if factor != 1:  # the pyramid's own filter, so a margin blurred into a pixel counts
+                from kornia.geometry.transform import build_pyramid
+
+                level = int(round(math.log2(factor)))
+                if 2 ** level == factor:
+                    mask = build_pyramid(mask, level + 1)[level]
+                else:
+                    mask = F.interpolate(mask, size=(size[1], size[0]), mode="area")
+            valid = (mask > 0.999).float()
+            r = _SSIM_WINDOW // 2
+            inner = 1 - F.max_pool2d(1 - valid, _SSIM_WINDOW, stride=1, padding=r)
+            self._weight_cache[key] = (valid[0].permute(1, 2, 0), inner[0].permute(1, 2, 0))
+        return self._weight_cache[key]
+
+    def _loss(self, img: torch.Tensor, target: torch.Tensor, weights=None) -> torch.Tensor:
+        """The photometric loss of a render [H,W,3] against its target; ``weights`` as :meth:`_weights`."""
         o = self.cfg.optim
-        loss = o.l1_weight * (img - target).abs().mean()
+        if weights is None:
+            loss = o.l1_weight * (img - target).abs().mean()
+        else:
+            loss = o.l1_weight * ((img - target).abs() * weights[0]).sum() / (weights[0].sum() * img.shape[-1])
         if o.ssim_weight > 0:
-            loss = loss + o.ssim_weight * (1 - _ssim(img, target))
+            loss = loss + o.ssim_weight * (1 - _ssim(img, target, None if weights is None else weights[1]))
         return loss
 
     # --- the loop ----------------------------------------------------------------------------
@@ -281,7 +317,7 @@ class Refiner:
         degree = active_sh_degree(step, cfg.splats.sh_every, cfg.splats.sh_degree)
         self._set_lrs(step)
         out, target, img = self.render_view(index, factor, sh_degree=degree)
-        loss = self._loss(img, target)
+        loss = self._loss(img, target, self._weights(index, factor, target.shape[1::-1]))
         if isinstance(self.densifier, MCMCDensifier):
             loss = loss + self.densifier.regularizer(self.splats)
         self._zero_grad()
@@ -374,7 +410,7 @@ class Refiner:
                     g["lr"] = lr * 0.1 ** (epoch / max(1, c.polish_epochs - 1))
                 for index in torch.randperm(n, generator=self.gen).tolist():
                     _, target, img = self.render_view(index, factor, sh_degree=degree)
-                    loss = self._loss(img, target)
+                    loss = self._loss(img, target, self._weights(index, factor, target.shape[1::-1]))
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
                     if not (math.isfinite(float(loss.detach())) and self._finite_grads()):
@@ -401,13 +437,15 @@ class Refiner:
                 continue
             x0 = cams.pose_delta[index].detach().clone()
             target = self._target(index, 1)
+            weights = self._weights(index, 1, target.shape[1::-1])
 
             def residual(x: torch.Tensor):
                 cams.pose_delta[index] = x
                 if bool(self._behind_the_scene(index)[0]):  # only this image moves: test it alone
                     return None
                 _, _, img = self.render_view(index, 1)
-                return (img - target).reshape(-1)
+                r = img - target
+                return (r if weights is None else r * weights[0]).reshape(-1)
 
             x, before, after = levenberg_marquardt(residual, x0, iterations=self.cfg.cameras.lm_iterations)
             cams.pose_delta[index] = x
@@ -458,7 +496,7 @@ class Refiner:
         losses, psnrs = [], []
         for i in range(len(self.scene)):
             _, target, img = self.render_view(i, 1, refined=refined)
-            losses.append(float(self._loss(img, target)))
+            losses.append(float(self._loss(img, target, self._weights(i, 1, target.shape[1::-1]))))
             psnrs.append(psnr(img.clamp(0, 1), target))
         return {"loss": float(np.mean(losses)), "psnr": float(np.mean(psnrs)),
                 "per_image_psnr": psnrs}

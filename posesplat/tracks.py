@@ -54,7 +54,7 @@ class Tracks:
 def triangulate(tracks: Tracks, viewmats: torch.Tensor) -> torch.Tensor:
     """[P,3] float64 world points nearest (least squares, perpendicular distance) to their
     keypoints' rays; viewmats [N,4,4] T_cw in ``tracks.image_ids`` order. A track whose rays are
-    less than ~0.8 degrees apart gets NaN."""
+    less than ~0.8 degrees apart, or whose point lands behind a camera that sees it, gets NaN."""
     P = len(tracks.point_ids)
     A = torch.zeros(P, 3, 3, dtype=torch.float64)
     b = torch.zeros(P, 3, dtype=torch.float64)
@@ -71,6 +71,13 @@ def triangulate(tracks: Tracks, viewmats: torch.Tensor) -> torch.Tensor:
     ok = torch.linalg.eigvalsh(A)[:, 0] > 1e-4
     X = torch.full((P, 3), float("nan"), dtype=torch.float64)
     X[ok] = torch.linalg.solve(A[ok], b[ok])
+    # the least-squares point is on the rays' lines, which run behind the cameras too
+    behind = torch.zeros(P, dtype=torch.bool)
+    for i, idx in enumerate(tracks.point):
+        if len(idx):
+            z = X[idx] @ viewmats[i, 2, :3].double() + viewmats[i, 2, 3].double()
+            behind[idx[z <= 0]] = True
+    X[behind] = float("nan")
     return X
 
 

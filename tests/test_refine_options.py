@@ -345,3 +345,52 @@ def test_final_ba_without_tracks_leaves_the_cameras_and_says_so(tmp_path_factory
     ba = r.run().report["final_ba"]
     assert ba["skipped"] == "no tracks" and not ba["poses"] and fits == []
     assert torch.equal(seen[0], seen[1])
+
+
+def _distorted_demo(tmp_path_factory):
+    """The demo with its camera made OPENCV (k1 = 0.08): undistorting its photos leaves margins
+    filled from outside them."""
+    import pycolmap
+
+    demo = _demo_dir(tmp_path_factory)
+    out = tmp_path_factory.getbasetemp() / "posesplat-demo-distorted"
+    if not (out / "sparse" / "0").is_dir():
+        rec = pycolmap.Reconstruction(str(demo / "sparse" / "0"))
+        for cid, cam in rec.cameras.items():
+            fx, fy, cx, cy = cam.params[:4]
+            rec.cameras[cid] = pycolmap.Camera(model="OPENCV", width=cam.width, height=cam.height,
+                                               params=[fx, fy, cx, cy, 0.08, 0.0, 0.0, 0.0], camera_id=cid)
+        (out / "sparse" / "0").mkdir(parents=True)
+        rec.write(str(out / "sparse" / "0"))
+    return out, demo / "images"
+
+
+@pytest.mark.parametrize("factor", [1, 2])
+def test_mask_invalid_leaves_the_undistortion_margin_out_of_the_loss(tmp_path_factory, factor):
+    model, images = _distorted_demo(tmp_path_factory)
+    scene = Scene.load(model / "sparse" / "0", images, downscale=2)
+    overrides = ["data.downscale=2", "optim.threads=1"]
+    masked = Refiner(scene, apply_overrides(load_config(None), overrides + ["optim.mask_invalid=true"]))
+    plain = Refiner(scene, apply_overrides(load_config(None), overrides))
+    _, target, img = masked.render_view(0, factor)
+    img = img.detach()
+    weights = masked._weights(0, factor, target.shape[1::-1])
+    assert plain._weights(0, factor, target.shape[1::-1]) is None
+    l1, ss = weights
+    assert 0.5 < float(l1.mean()) < 0.999 and float(ss.mean()) < float(l1.mean())  # a margin, SSIM's wider
+    if factor == 1:
+        assert torch.equal(l1[..., 0] == 0, scene.valid_mask(scene.images[0].camera_id) <= 0.999)
+    # whatever the photo holds in the margin, the masked loss is the same; the plain one is not
+    changed = torch.where(l1 == 0, 1.0 - target, target)
+    a, b = masked._loss(img, target, weights), masked._loss(img, changed, weights)
+    assert torch.allclose(a, b, rtol=0, atol=1e-7), (float(a), float(b))
+    assert abs(float(plain._loss(img, target)) - float(plain._loss(img, changed))) > 1e-4
+    # and inside the photo it still counts
+    inner = torch.where(ss > 0, 1.0 - target, target)
+    assert abs(float(masked._loss(img, inner, weights)) - float(a)) > 1e-3
+
+
+def test_mask_invalid_changes_nothing_for_pinhole_cameras(tmp_path_factory):
+    r = _demo_refiner(tmp_path_factory, ["optim.mask_invalid=true"])
+    _, target, img = r.render_view(0)
+    assert r._weights(0, 1, target.shape[1::-1]) is None

@@ -37,6 +37,19 @@ def test_triangulate_gives_the_points_back():
     assert 1e-4 < float(err.mean()) < 0.05
 
 
+def test_a_point_behind_a_camera_that_sees_it_gives_no_point():
+    X, V, tracks = _synthetic()
+    back = look_at(torch.tensor([0.0, 0.3, -6.0]), torch.tensor([0.0, 0.3, -12.0]))  # looks away from them
+    Xc = X @ back[:3, :3].T + back[:3, 3]
+    assert bool((Xc[:, 2] < 0).all())
+    seen = torch.arange(5)  # it "sees" the first five points (their rays' lines pass through them)
+    with_back = Tracks(list(range(6)), tracks.point_ids, tracks.point + [seen],
+                       tracks.ray + [Xc[seen, :2] / Xc[seen, 2:]])
+    P = triangulate(with_back, torch.cat([V, back[None]]))
+    assert bool(torch.isnan(P[:5]).all())
+    torch.testing.assert_close(P[5:], X[5:], rtol=0, atol=1e-9)
+
+
 def test_parallel_rays_give_no_point():
     X, V, tracks = _synthetic()
     twice = Tracks([0, 1], tracks.point_ids, [tracks.point[0]] * 2, [tracks.ray[0]] * 2)  # one view twice
