@@ -73,6 +73,7 @@ optim:
                               # which each next factor starts, e.g. [300, 900] for [4, 2, 1]
   exposure: false         # per-image affine colour compensation
   mask_invalid: false     # leave the undistorted photos' margins (filled from outside the photo) out of the loss
+                          # (fox seeds 0 / 2: principal point 1.89 / 2.93 px with it, 1.12 / 2.22 without)
   seed: 0
   threads: 0              # kernel threads; 0 = all cores
 
