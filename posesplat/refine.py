@@ -248,9 +248,9 @@ class Refiner:
             img = img @ E[:, :3].T + E[:, 3]
         return out, target, img
 
-    def _weights(self, index: int, factor: int, size: tuple[int, int]):
-        """(L1, SSIM) pixel weights [h,w,1] of image ``index`` at a pyramid factor, or None where its
-        camera is not undistorted: 0 where the undistorted photo is (partly) filled from outside
+    def _weights(self, index: int, factor: int, target: torch.Tensor):
+        """(L1, SSIM) pixel weights [h,w,1] of image ``index``'s ``target`` [h,w,3] at a pyramid
+        factor, or None where its camera is not undistorted: 0 where the undistorted photo is (partly) filled from outside
         the photo (its black margin), and for SSIM also where its window reaches such a pixel."""
         cam = self.scene.camera_of(index)
         if not (cam.distorted and self.cfg.optim.mask_invalid):
@@ -265,7 +265,7 @@ class Refiner:
                 if 2 ** level == factor:
                     mask = build_pyramid(mask, level + 1)[level]
                 else:
-                    mask = F.interpolate(mask, size=(size[1], size[0]), mode="area")
+                    mask = F.interpolate(mask, size=target.shape[:2], mode="area")
             valid = (mask > 0.999).float()
             r = _SSIM_WINDOW // 2
             inner = 1 - F.max_pool2d(1 - valid, _SSIM_WINDOW, stride=1, padding=r)
@@ -317,7 +317,7 @@ class Refiner:
         degree = active_sh_degree(step, cfg.splats.sh_every, cfg.splats.sh_degree)
         self._set_lrs(step)
         out, target, img = self.render_view(index, factor, sh_degree=degree)
-        loss = self._loss(img, target, self._weights(index, factor, target.shape[1::-1]))
+        loss = self._loss(img, target, self._weights(index, factor, target))
         if isinstance(self.densifier, MCMCDensifier):
             loss = loss + self.densifier.regularizer(self.splats)
         self._zero_grad()
@@ -410,7 +410,7 @@ class Refiner:
                     g["lr"] = lr * 0.1 ** (epoch / max(1, c.polish_epochs - 1))
                 for index in torch.randperm(n, generator=self.gen).tolist():
                     _, target, img = self.render_view(index, factor, sh_degree=degree)
-                    loss = self._loss(img, target, self._weights(index, factor, target.shape[1::-1]))
+                    loss = self._loss(img, target, self._weights(index, factor, target))
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
                     if not (math.isfinite(float(loss.detach())) and self._finite_grads()):
@@ -437,7 +437,7 @@ class Refiner:
                 continue
             x0 = cams.pose_delta[index].detach().clone()
             target = self._target(index, 1)
-            weights = self._weights(index, 1, target.shape[1::-1])
+            weights = self._weights(index, 1, target)
 
             def residual(x: torch.Tensor):
                 cams.pose_delta[index] = x
@@ -496,7 +496,7 @@ class Refiner:
         losses, psnrs = [], []
         for i in range(len(self.scene)):
             _, target, img = self.render_view(i, 1, refined=refined)
-            losses.append(float(self._loss(img, target, self._weights(i, 1, target.shape[1::-1]))))
+            losses.append(float(self._loss(img, target, self._weights(i, 1, target))))
             psnrs.append(psnr(img.clamp(0, 1), target))
         return {"loss": float(np.mean(losses)), "psnr": float(np.mean(psnrs)),
                 "per_image_psnr": psnrs}

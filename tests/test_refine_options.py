@@ -374,8 +374,8 @@ def test_mask_invalid_leaves_the_undistortion_margin_out_of_the_loss(tmp_path_fa
     plain = Refiner(scene, apply_overrides(load_config(None), overrides))
     _, target, img = masked.render_view(0, factor)
     img = img.detach()
-    weights = masked._weights(0, factor, target.shape[1::-1])
-    assert plain._weights(0, factor, target.shape[1::-1]) is None
+    weights = masked._weights(0, factor, target)
+    assert plain._weights(0, factor, target) is None
     l1, ss = weights
     assert 0.5 < float(l1.mean()) < 0.999 and float(ss.mean()) < float(l1.mean())  # a margin, SSIM's wider
     if factor == 1:
@@ -393,4 +393,4 @@ def test_mask_invalid_leaves_the_undistortion_margin_out_of_the_loss(tmp_path_fa
 def test_mask_invalid_changes_nothing_for_pinhole_cameras(tmp_path_factory):
     r = _demo_refiner(tmp_path_factory, ["optim.mask_invalid=true"])
     _, target, img = r.render_view(0)
-    assert r._weights(0, 1, target.shape[1::-1]) is None
+    assert r._weights(0, 1, target) is None
