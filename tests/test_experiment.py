@@ -243,6 +243,14 @@ def test_retriangulated_points_agree_with_the_perturbed_cameras(demo, tmp_path):
     assert all((written.points3D[p].xyz == retri.points3D[p].xyz).all() for p in retri.points3D)
 
 
+def test_noise_levels_that_differ_only_in_their_points_are_two_levels(demo, tmp_path):
+    p = tmp_path / "e.yaml"
+    p.write_text(EXPERIMENT.replace("noise:\n", "noise:\n  - {rot_deg: 1.0, trans: 0.01, focal: 0.03, pp: 5, "
+                                                 "points: retriangulate}\n"))
+    cells = plan(load_experiment(p))
+    assert sorted({c.tag for c in cells}) == ["rot1_trans0.01_focal0.03_pp5", "rot1_trans0.01_focal0.03_pp5_retriangulate"]
+
+
 def test_noise_points_must_be_keep_or_retriangulate(tmp_path, capsys):
     p = tmp_path / "e.yaml"
     p.write_text(EXPERIMENT.replace("pp: 5}", "pp: 5, points: fresh}"))
