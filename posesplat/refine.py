@@ -49,15 +49,24 @@ class RefineResult:
 _SSIM_WINDOW = 11
 
 
+def _weighted_mean(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Mean of x [H,W,C] with per-pixel weights [H,W,1]."""
+    return (x * weights).sum() / (weights.sum() * x.shape[-1])
+
+
 def _ssim(a: torch.Tensor, b: torch.Tensor, weights: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Mean SSIM of two [H,W,3] images (kornia, 11x11 Gaussian window); with ``weights`` [H,W,1]
     the weighted mean of its map."""
     from kornia.metrics import ssim
 
     m = ssim(a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None], _SSIM_WINDOW)
-    if weights is None:
-        return m.mean()
-    return (m[0].permute(1, 2, 0) * weights).sum() / (weights.sum() * m.shape[1])
+    return m.mean() if weights is None else _weighted_mean(m[0].permute(1, 2, 0), weights)
+
+
+def _pyramid_level(factor: int) -> Optional[int]:
+    """The pyramid level of a factor that is a power of two (0 for 1), else None (area resampling)."""
+    level = int(round(math.log2(factor)))
+    return level if 2 ** level == factor else None
 
 
 def _centres(V: torch.Tensor) -> torch.Tensor:
@@ -223,8 +232,8 @@ class Refiner:
     def _target(self, index: int, factor: int) -> torch.Tensor:
         if factor == 1:
             return self.scene.image(index)
-        level = int(round(math.log2(factor)))
-        if 2 ** level == factor:
+        level = _pyramid_level(factor)
+        if level is not None:
             return self.scene.pyramid(index, level + 1)[level]
         img = self.scene.image(index)  # a factor that is no power of two: area resampling
         h, w = img.shape[:2]
@@ -250,8 +259,9 @@ class Refiner:
 
     def _weights(self, index: int, factor: int, target: torch.Tensor):
         """(L1, SSIM) pixel weights [h,w,1] of image ``index``'s ``target`` [h,w,3] at a pyramid
-        factor, or None where its camera is not undistorted: 0 where the undistorted photo is (partly) filled from outside
-        the photo (its black margin), and for SSIM also where its window reaches such a pixel."""
+        factor, or None where its camera is not undistorted: 0 where the undistorted photo is
+        (partly) filled from outside the photo (its black margin), and for SSIM also where its
+        window reaches such a pixel."""
         cam = self.scene.camera_of(index)
         if not (cam.distorted and self.cfg.optim.mask_invalid):
             return None
@@ -261,8 +271,8 @@ class Refiner:
             if factor != 1:  # the pyramid's own filter, so a margin blurred into a pixel counts
                 from kornia.geometry.transform import build_pyramid
 
-                level = int(round(math.log2(factor)))
-                if 2 ** level == factor:
+                level = _pyramid_level(factor)
+                if level is not None:
                     mask = build_pyramid(mask, level + 1)[level]
                 else:
                     mask = F.interpolate(mask, size=target.shape[:2], mode="area")
@@ -275,10 +285,8 @@ class Refiner:
     def _loss(self, img: torch.Tensor, target: torch.Tensor, weights=None) -> torch.Tensor:
         """The photometric loss of a render [H,W,3] against its target; ``weights`` as :meth:`_weights`."""
         o = self.cfg.optim
-        if weights is None:
-            loss = o.l1_weight * (img - target).abs().mean()
-        else:
-            loss = o.l1_weight * ((img - target).abs() * weights[0]).sum() / (weights[0].sum() * img.shape[-1])
+        diff = (img - target).abs()
+        loss = o.l1_weight * (diff.mean() if weights is None else _weighted_mean(diff, weights[0]))
         if o.ssim_weight > 0:
             loss = loss + o.ssim_weight * (1 - _ssim(img, target, None if weights is None else weights[1]))
         return loss
