@@ -9,7 +9,11 @@ feature tracks how well they pin the intrinsics down, with pycolmap's bundle adj
   costs on the tracks, the pose change how far the poses follow it;
 * ``free``: one bundle adjustment of the reference with focal, principal point and distortion all
   free: where the tracks themselves put the intrinsics the reference holds (COLMAP keeps the
-  principal point at the image centre by default);
+  principal point at the image centre by default), with their statistical standard deviations
+  (pycolmap's BA covariance) and how many of those the reference's principal point lies from the
+  fit; ``free_distortion_held`` the same with the reference's distortion held. Where the two fits
+  differ by more than their deviations, the camera model, not the keypoints' noise, sets where the
+  tracks put the principal point;
 * for each ``--refined`` model: its errors against the reference (as ``refine-cameras eval``) and
   against the reference re-adjusted to the refined intrinsics (its intrinsics held, poses and points
   re-adjusted), which separates the pose error from the error the intrinsics' offset drags along.
@@ -32,9 +36,11 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
-from posesplat.metrics import bundle_adjust, pose_errors, reprojection_errors, with_cameras
+from posesplat.metrics import (IntrinsicsFit, bundle_adjust, pose_errors, reprojection_errors, tracks_intrinsics,
+                               with_cameras)
 from posesplat.scene import load_model, pinhole_intrinsics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,6 +61,19 @@ def held(ref: pycolmap.Reconstruction, focal: float = 0.0, pp: float = 0.0) -> d
     return {"focal_offset_pct": 100 * focal, "pp_offset_px": pp,
             "reprojection_px": round(reprojection_errors(adjusted)["mean"], 5),
             "poses_move": {k: v for k, v in medians(pose_errors(adjusted, ref)).items() if k in ("rotation_deg", "translation_rel")}}
+
+
+def sigmas(fit: IntrinsicsFit) -> dict:
+    """Standard deviation of each fitted intrinsic (pixels; distortion coefficients unitless)."""
+    return {n: float(f"{sd:.4g}") for n, sd in zip(fit.names, np.sqrt(np.diag(fit.covariance)))}
+
+
+def pp_off_by_sigmas(fit: IntrinsicsFit, cam: pycolmap.Camera) -> float:
+    """How far ``cam``'s principal point lies from the fitted one, in the fit's standard deviations
+    (Mahalanobis distance over (cx, cy))."""
+    idx = [fit.names.index(n) for n in ("cx", "cy")]
+    d = np.asarray(pinhole_intrinsics(cam)[2:], dtype=np.float64) - fit.values[idx]
+    return round(float(np.sqrt(d @ np.linalg.solve(fit.covariance[np.ix_(idx, idx)], d))), 2)
 
 
 def tracks_only(perturbed: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> dict:
@@ -87,10 +106,13 @@ def main() -> None:
                                   "common_turn_deg": [round(v, 4) for v in c["deg"]],
                                   "common_turn_makes_up_for_pp_px": [round(v, 2) for v in c["as_pp_px"]]}
     out["held"] = [held(ref, focal=f) for f in (0.003, 0.01, 0.03)] + [held(ref, pp=p) for p in (2.0, 5.0, 10.0)]
-    free = bundle_adjust(ref, poses=True, focal=True, principal_point=True, distortion=True)
-    out["free"] = {"reprojection_px": round(reprojection_errors(free)["mean"], 5),
-                   "intrinsics": {cid: pinhole_intrinsics(free.camera(cid)) for cid in free.cameras},
-                   "against_reference": medians(pose_errors(free, ref))}
+    for key, distortion in (("free", True), ("free_distortion_held", False)):
+        free, fits = tracks_intrinsics(ref, distortion=distortion)
+        out[key] = {"reprojection_px": round(reprojection_errors(free)["mean"], 5),
+                    "intrinsics": {cid: pinhole_intrinsics(free.camera(cid)) for cid in free.cameras},
+                    "intrinsics_sigma_px": {cid: sigmas(fit) for cid, fit in fits.items()},
+                    "reference_pp_off_by_sigmas": {cid: pp_off_by_sigmas(fit, ref.camera(cid)) for cid, fit in fits.items()},
+                    "against_reference": medians(pose_errors(free, ref))}
     scored = []
     for path in a.refined:
         pred, _ = load_model(path)

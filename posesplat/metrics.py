@@ -336,13 +336,9 @@ def with_cameras(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | 
     return work
 
 
-def bundle_adjust(rec: pycolmap.Reconstruction, *, poses: bool, focal: bool = False, principal_point: bool = False,
-                  distortion: bool = False, constant_images=(), constant_cameras=()) -> pycolmap.Reconstruction:
-    """pycolmap's bundle adjustment of a copy of ``rec`` on its feature tracks: the 3D points always
-    move, the poses and intrinsics as asked (the rest held), never those of ``constant_images``
-    (image ids) and ``constant_cameras`` (camera ids). One solver thread: the same result on every
-    machine."""
-    work = pycolmap.Reconstruction(rec)
+def _adjuster(work: pycolmap.Reconstruction, *, poses: bool, focal: bool, principal_point: bool, distortion: bool,
+              constant_images=(), constant_cameras=()) -> pycolmap.CeresBundleAdjuster:
+    """pycolmap's Ceres bundle adjuster of ``work`` in place, as :func:`bundle_adjust` describes."""
     config = pycolmap.BundleAdjustmentConfig()
     for iid in work.reg_image_ids():
         config.add_image(iid)
@@ -357,8 +353,54 @@ def bundle_adjust(rec: pycolmap.Reconstruction, *, poses: bool, focal: bool = Fa
     options.print_summary = False
     options.ceres.solver_options.num_threads = 1
     options.ceres.solver_options.max_num_iterations = 200
-    pycolmap.create_default_bundle_adjuster(options, config, work).solve()
+    return pycolmap.create_default_ceres_bundle_adjuster(options, config, work)
+
+
+def bundle_adjust(rec: pycolmap.Reconstruction, *, poses: bool, focal: bool = False, principal_point: bool = False,
+                  distortion: bool = False, constant_images=(), constant_cameras=()) -> pycolmap.Reconstruction:
+    """pycolmap's bundle adjustment of a copy of ``rec`` on its feature tracks: the 3D points always
+    move, the poses and intrinsics as asked (the rest held), never those of ``constant_images``
+    (image ids) and ``constant_cameras`` (camera ids). One solver thread: the same result on every
+    machine."""
+    work = pycolmap.Reconstruction(rec)
+    _adjuster(work, poses=poses, focal=focal, principal_point=principal_point, distortion=distortion,
+              constant_images=constant_images, constant_cameras=constant_cameras).solve()
     return work
+
+
+@dataclass
+class IntrinsicsFit:
+    """Where a camera's feature tracks put its intrinsics, and how tightly (statistically)."""
+    names: list[str]  # the fitted parameters, in pycolmap's order: e.g. ["fx", "fy", "cx", "cy"]
+    values: np.ndarray  # (P,) the bundle-adjusted values (pixels)
+    covariance: np.ndarray  # (P, P) their covariance (pixels^2), residual variance from the fit
+
+
+def tracks_intrinsics(rec: pycolmap.Reconstruction, *, distortion: bool = False) -> tuple[pycolmap.Reconstruction, dict[int, IntrinsicsFit]]:
+    """A bundle adjustment of a copy of ``rec`` with poses, points, focal lengths and principal
+    points free (and the distortion if asked), and per camera id the covariance of its fitted
+    intrinsics (pycolmap's BA covariance, scaled by the residual variance sum(r^2) / (n - p)).
+
+    The covariance is statistical only: it assumes the camera model is right and the keypoint
+    errors independent, so it says how much the tracks could tell, not how wrong the model is.
+    Raises RuntimeError where pycolmap cannot estimate it (a gauge left free)."""
+    work = pycolmap.Reconstruction(rec)
+    adjuster = _adjuster(work, poses=True, focal=True, principal_point=True, distortion=distortion)
+    summary = adjuster.solve().ceres_summary
+    variance = 2.0 * summary.final_cost / max(summary.num_residuals - summary.num_effective_parameters, 1)
+    cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), work, adjuster)
+    if cov is None:
+        raise RuntimeError("pycolmap could not estimate the bundle adjustment's covariance")
+    fits = {}
+    for cid, cam in work.cameras.items():
+        free = sorted(list(cam.focal_length_idxs()) + list(cam.principal_point_idxs())
+                      + (list(cam.extra_params_idxs()) if distortion else []))
+        names = [n.strip() for n in cam.params_info.split(",")]
+        C = cov.get_other_params_cov(cam.params)
+        if C is None or C.shape != (len(free), len(free)):
+            raise RuntimeError(f"no covariance for camera {cid}'s intrinsics")
+        fits[int(cid)] = IntrinsicsFit([names[i] for i in free], np.array(cam.params)[free], variance * C)
+    return work, fits
 
 
 def retriangulated_reprojection_errors(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | None = None,

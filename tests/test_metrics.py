@@ -259,3 +259,38 @@ def test_retriangulated_reprojection_error_judges_the_cameras(fox):
     vm = {i: image_pose(p, i) for i in p.reg_image_ids()}
     same = retriangulated_reprojection_errors(fox, vm, {1: pinhole_intrinsics(p.camera(1))})
     assert same["mean"] == pytest.approx(moved["mean"], rel=1e-6)
+
+
+def test_tracks_intrinsics_covariance_matches_the_spread_of_its_estimates(tmp_path):
+    """The demo's true model, its keypoints re-drawn 12 times as exact projections plus 0.5 px noise:
+    the fitted principal points scatter around the truth as the covariance says (its variance is
+    scaled by the fit's residuals: unscaled it would be 4x too small)."""
+    from posesplat.demo import make_demo
+    from posesplat.metrics import tracks_intrinsics
+
+    ref, _ = load_model(make_demo(tmp_path / "demo") / "reference" / "0")
+    truth = np.asarray(ref.camera(1).params)[2:]
+    rng = np.random.default_rng(0)
+    est, sd = [], []
+    for _ in range(12):
+        _, fits = tracks_intrinsics(_renoised(ref, rng, 0.5))
+        assert fits[1].names == ["fx", "fy", "cx", "cy"] and fits[1].covariance.shape == (4, 4)
+        est.append(fits[1].values[2:])
+        sd.append(np.sqrt(np.diag(fits[1].covariance))[2:])
+    est, sd = np.array(est), np.array(sd).mean(axis=0)
+    ratio = est.std(axis=0, ddof=1) / sd
+    assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio
+    assert np.all(np.abs(est.mean(axis=0) - truth) < 4 * sd / np.sqrt(len(est)))
+    # the keypoints' noise doubled, the deviations double
+    _, twice = tracks_intrinsics(_renoised(ref, rng, 1.0))
+    assert np.sqrt(np.diag(twice[1].covariance))[2:] == pytest.approx(2 * sd, rel=0.25)
+
+
+def _renoised(ref: pycolmap.Reconstruction, rng, sigma: float) -> pycolmap.Reconstruction:
+    rec = pycolmap.Reconstruction(ref)
+    for im in rec.images.values():
+        cam = rec.camera(im.camera_id)
+        for p in im.points2D:
+            if p.has_point3D():
+                p.xy = cam.img_from_cam(im.cam_from_world() * rec.points3D[p.point3D_id].xyz) + rng.normal(0, sigma, 2)
+    return rec
