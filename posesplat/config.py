@@ -96,6 +96,9 @@ class DataConfig:
     downscale: float = 4.0  # images are rendered at 1/downscale of full resolution
     cache_mb: int = 1024  # bound of the decoded-image cache
     max_images: int = 0  # 0 = all
+    # undistorted photos are re-made with the refined intrinsics at each splat restart and after the
+    # final adjustment: the distortion is taken about the camera's fx, fy, cx, cy
+    reundistort: bool = False
 
     def _check(self, c: _Checker) -> None:
         c.at_least("downscale", 1.0)

@@ -207,6 +207,21 @@ class Refiner:
         self.ba_report: Optional[dict] = None  # what cameras.final_ba did (adjust_to_tracks)
         self.ba_s = self.ba_splats_s = 0.0  # seconds in it and in the splat-only steps after it
 
+    def _undistort_to(self, K: Optional[torch.Tensor]) -> None:
+        """The photos undistorted to the intrinsics ``K`` [C,4] (full resolution, camera order), or
+        to the model's where None; the loss's cached pixel weights follow."""
+        changed = False
+        for k, cid in enumerate(sorted(self.scene.cameras)):
+            target = self.scene.cameras[cid].full_intrinsics if K is None else K[k].tolist()
+            changed |= self.scene.undistort_with(cid, target)
+        if changed:
+            self._weight_cache.clear()
+
+    def reundistort(self) -> None:
+        """With ``data.reundistort``, the photos undistorted afresh about the current intrinsics."""
+        if self.cfg.data.reundistort:
+            self._undistort_to(self.cams.camera_intrinsics().detach())
+
     def _seed_splats(self) -> Splats:
         s = self.cfg.splats
         return Splats.from_points(*self.seed_points, sh_degree=s.sh_degree, init_opacity=s.init_opacity, knn=s.knn)
@@ -525,6 +540,7 @@ class Refiner:
             if step == cfg.cameras.warmup and self.warmup_eval is None:
                 self.warmup_eval = self.evaluate(refined=False)
             if step in self.restart_steps:  # at the step's start: a checkpoint of step S resumes before it
+                self.reundistort()
                 self.restart_splats()
             if self._polish_due(step):
                 self.polish_cameras(step)
@@ -556,6 +572,7 @@ class Refiner:
             self.adjust_to_tracks(poses=ba_poses, focal=ba_focal)
             self.ba_s += time.perf_counter() - t_ba
             if "skipped" not in self.ba_report:
+                self.reundistort()
                 self.fit_splats(cfg.cameras.final_ba_splat_steps)
             self.elapsed = time.perf_counter() - t0
         return self.finish(self.elapsed)
@@ -649,6 +666,7 @@ class Refiner:
             "gen": self.gen.get_state(),
             "skipped": self.skipped, "warmup_eval": self.warmup_eval, "polish_s": self.polish_s,
             "lm_s": self.lm_s,
+            "undistort": {int(cid): list(self.scene.undistortion_intrinsics(cid)) for cid in sorted(self.scene.cameras)},
         }
 
     def load_state_dict(self, st: dict) -> None:
@@ -676,6 +694,9 @@ class Refiner:
         self.skipped, self.warmup_eval = list(st["skipped"]), st["warmup_eval"]
         self.polish_s = float(st.get("polish_s", 0.0))
         self.lm_s = float(st.get("lm_s", 0.0))
+        for cid, K in st.get("undistort", {}).items():
+            self.scene.undistort_with(int(cid), K)
+        self._weight_cache.clear()
 
     @torch.no_grad()
     def finish(self, train_s: float) -> RefineResult:
@@ -684,6 +705,7 @@ class Refiner:
         ``RefineResult.viewmats`` afterwards, not with ``render_view``."""
         scene = self.scene
         final = self.evaluate(refined=True)
+        self._undistort_to(None)  # the input cameras are scored on the photos as they undistort them
         input_cams = self.evaluate(refined=False)
         V0 = self.cams.viewmats0
         V1 = self.cams.viewmats()

@@ -17,7 +17,9 @@ the same rule for pyramid levels, whose sizes kornia floors) rather than dividin
 
 Undistortion. Cameras of model PINHOLE and SIMPLE_PINHOLE are used as they are. SIMPLE_RADIAL,
 RADIAL, OPENCV and FULL_OPENCV images are undistorted with OpenCV to a PINHOLE camera of the same
-size whose ``fx, fy, cx, cy`` equal the original model's (the remap maps are cached per camera).
+size whose ``fx, fy, cx, cy`` equal the original model's (the remap maps are cached per camera),
+or others set with :meth:`Scene.undistort_with` (the distortion is then taken about those, as a
+COLMAP model with those intrinsics and that distortion defines the photo).
 Pixels of the undistorted image whose source lies outside the photo are black;
 :meth:`Scene.valid_mask` says which they are. Refined pinhole intrinsics are written back into the
 original model's focal and principal-point parameters, the distortion coefficients kept.
@@ -38,7 +40,7 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -879,6 +881,13 @@ class _LRUCache:
     def __len__(self) -> int:
         return len(self._data)
 
+    def discard(self, predicate: Callable[[object], bool]) -> None:
+        """Drop every entry whose key satisfies ``predicate``."""
+        with self._lock:
+            for k in [k for k in self._data if predicate(k)]:
+                self.nbytes -= self._sizes.pop(k)
+                del self._data[k]
+
     def clear(self) -> None:
         with self._lock:
             self._data.clear()
@@ -990,6 +999,7 @@ class Scene:
         self._index_of = {im.image_id: im.index for im in self.images}
         self._cache = _LRUCache(cache_bytes)
         self._maps = _LRUCache(max(cache_bytes // 4, 64 << 20))
+        self._undistort_K: dict[int, tuple[float, float, float, float]] = {}  # where not the model's
 
     # --- construction ---------------------------------------------------------------------
     @classmethod
@@ -1045,6 +1055,33 @@ class Scene:
         return cam.render_width, cam.render_height
 
     # --- undistortion ---------------------------------------------------------------------
+    def undistortion_intrinsics(self, camera_id: int) -> tuple[float, float, float, float]:
+        """Full-resolution (fx, fy, cx, cy) of the pinhole camera that ``camera_id``'s photos are
+        undistorted to: the model's, unless :meth:`undistort_with` set others."""
+        return self._undistort_K.get(camera_id, self.cameras[camera_id].full_intrinsics)
+
+    def undistort_with(self, camera_id: int, intrinsics: Sequence[float]) -> bool:
+        """From now on undistort ``camera_id``'s photos to the pinhole camera ``intrinsics``
+        (full-resolution fx, fy, cx, cy) with the model's distortion taken about it, as COLMAP's
+        model with those intrinsics and that distortion defines the photos. Its cached images,
+        pyramids, mask and maps are dropped. Returns whether anything changed (never for a camera
+        without distortion)."""
+        cam = self.cameras[camera_id]
+        K = tuple(float(v) for v in intrinsics)
+        if len(K) != 4 or not all(math.isfinite(v) for v in K) or K[0] <= 0 or K[1] <= 0:
+            raise ValueError(f"camera {camera_id}: undistortion intrinsics must be 4 finite numbers with "
+                             f"positive focal lengths, got {K}")
+        if not cam.distorted or K == self.undistortion_intrinsics(camera_id):
+            return False
+        if K == cam.full_intrinsics:
+            self._undistort_K.pop(camera_id, None)
+        else:
+            self._undistort_K[camera_id] = K
+        self._maps.discard(lambda key: key == camera_id)
+        mine = {im.index for im in self.images if im.camera_id == camera_id}
+        self._cache.discard(lambda key: key == ("mask", camera_id) or (key[0] in ("img", "pyr") and key[1] in mine))
+        return True
+
     def undistort_maps(self, camera_id: int) -> tuple[np.ndarray, np.ndarray] | None:
         """OpenCV remap maps (float32, full resolution) from the undistorted pinhole image to the
         photo, or None for a camera without distortion. Cached per camera."""
@@ -1053,7 +1090,7 @@ class Scene:
             return None
         maps = self._maps.get(camera_id)
         if maps is None:
-            maps = _undistort_maps(cam)
+            maps = _undistort_maps(cam, self.undistortion_intrinsics(camera_id))
             self._maps.put(camera_id, maps)
         return maps
 
@@ -1133,11 +1170,14 @@ class Scene:
         return list(out)
 
 
-def _undistort_maps(cam: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
-    """Maps for ``cv2.remap``: for every pixel of the pinhole image (same fx, fy, cx, cy, same size),
-    where to sample the photo. OpenCV puts pixel centres at integers, COLMAP at +0.5, so both
-    principal points are shifted by -0.5 for OpenCV; the maps come out in OpenCV's pixel coords."""
-    K = np.array([[cam.fx, 0.0, cam.cx - 0.5], [0.0, cam.fy, cam.cy - 0.5], [0.0, 0.0, 1.0]])
+def _undistort_maps(cam: CameraInfo, intrinsics: Sequence[float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Maps for ``cv2.remap``: for every pixel of the pinhole image (``intrinsics``, full-resolution
+    fx, fy, cx, cy; default the camera's own; same size), where to sample the photo of the camera
+    with those intrinsics and ``cam``'s distortion. OpenCV puts pixel centres at integers, COLMAP at
+    +0.5, so both principal points are shifted by -0.5 for OpenCV; the maps come out in OpenCV's
+    pixel coords."""
+    fx, fy, cx, cy = cam.full_intrinsics if intrinsics is None else intrinsics
+    K = np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]])
     dist = np.asarray(cam.dist_coeffs, dtype=np.float64)
     m1, m2 = cv2.initUndistortRectifyMap(K, dist, None, K, (cam.width, cam.height), cv2.CV_32FC1)
     return m1, m2

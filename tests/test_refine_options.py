@@ -394,3 +394,88 @@ def test_mask_invalid_changes_nothing_for_pinhole_cameras(tmp_path_factory):
     r = _demo_refiner(tmp_path_factory, ["optim.mask_invalid=true"])
     _, target, img = r.render_view(0)
     assert r._weights(0, 1, target) is None
+
+
+def test_undistort_with_gives_the_photos_a_model_with_those_intrinsics_gives(tmp_path_factory):
+    """Undistorting to other intrinsics gives, bit for bit, the images and mask of a model whose
+    camera has those intrinsics and the same distortion; back to the model's, the first images."""
+    import pycolmap
+
+    model, images = _distorted_demo(tmp_path_factory)
+    scene = Scene.load(model / "sparse" / "0", images, downscale=2)
+    cid = scene.images[0].camera_id
+    K = scene.cameras[cid].full_intrinsics
+    first, mask = scene.image(0).clone(), scene.valid_mask(cid).clone()
+    scene.pyramid(0, 2)
+    moved = (K[0] * 1.02, K[1] * 1.02, K[2] + 3.0, K[3] - 2.0)
+    assert scene.undistort_with(cid, moved) and not scene.undistort_with(cid, moved)
+    assert scene.undistortion_intrinsics(cid) == moved
+    rec = pycolmap.Reconstruction(str(model / "sparse" / "0"))
+    cam = rec.cameras[cid]
+    rec.cameras[cid] = pycolmap.Camera(model="OPENCV", width=cam.width, height=cam.height,
+                                       params=list(moved) + list(cam.params[4:]), camera_id=cid)
+    other_dir = tmp_path_factory.mktemp("moved") / "0"
+    other_dir.mkdir()
+    rec.write(str(other_dir))
+    other = Scene.load(other_dir, images, downscale=2)
+    assert not torch.equal(scene.image(0), first), "the images did not change"
+    assert torch.equal(scene.image(0), other.image(0))
+    assert torch.equal(scene.pyramid(0, 2)[1], other.pyramid(0, 2)[1])
+    assert torch.equal(scene.valid_mask(cid), other.valid_mask(cid))
+    assert scene.undistort_with(cid, K) and torch.equal(scene.image(0), first)
+    assert torch.equal(scene.valid_mask(cid), mask)
+    with pytest.raises(ValueError, match="positive focal"):
+        scene.undistort_with(cid, (0.0, K[1], K[2], K[3]))
+    pinhole = Scene.load(_demo_dir(tmp_path_factory) / "sparse" / "0", images, downscale=2)
+    assert not pinhole.undistort_with(cid, moved), "a camera without distortion has nothing to re-make"
+
+
+def _distorted_refiner(tmp_path_factory, overrides):
+    model, images = _distorted_demo(tmp_path_factory)
+    cfg = apply_overrides(load_config(None), ["data.downscale=2", "optim.threads=1", "splats.densify_from=1000",
+                                              "splats.densify_until=1000", "optim.coarse_to_fine=[1]",
+                                              "rerun.enabled=false", "cameras.lm_iterations=0"] + overrides)
+    return Refiner(Scene.load(model / "sparse" / "0", images, downscale=2), cfg)
+
+
+def test_reundistort_remakes_the_photos_about_the_intrinsics_at_each_restart_and_after_the_adjustment(
+        tmp_path_factory, monkeypatch):
+    over = ["cameras.warmup=2", "splats.restart_at=[6]", "optim.steps=10", "data.reundistort=true"]
+    r = _distorted_refiner(tmp_path_factory, over)
+    cid = r.scene.images[0].camera_id
+    model_K = r.scene.cameras[cid].full_intrinsics
+    seen = []
+    restart, fit = r.restart_splats, r.fit_splats
+    monkeypatch.setattr(r, "restart_splats", lambda: (seen.append(("restart", r.scene.undistortion_intrinsics(cid),
+                                                                   tuple(r.cams.camera_intrinsics()[0].tolist()))),
+                                                      restart()))
+    monkeypatch.setattr(r, "fit_splats", lambda steps: (seen.append(("fit", r.scene.undistortion_intrinsics(cid),
+                                                                     tuple(r.cams.camera_intrinsics()[0].tolist()))),
+                                                        fit(steps)))
+    result = r.run()
+    assert [w for w, *_ in seen] == ["restart", "fit"]
+    for what, used, current in seen:
+        assert used == current and used != model_K, what
+    assert r.scene.undistortion_intrinsics(cid) == model_K, "the input cameras were scored on other photos"
+    plain = _distorted_refiner(tmp_path_factory, over[:-1]).run()
+    assert plain.intrinsics != result.intrinsics, "re-making the photos changed nothing: the test sees nothing"
+
+
+@pytest.mark.parametrize("stop_after", [5, 7])
+def test_a_resumed_run_with_reundistort_ends_bit_for_bit_as_an_uninterrupted_one(tmp_path_factory, stop_after):
+    from posesplat.refine import Interrupted
+
+    over = ["cameras.warmup=2", "splats.restart_at=[6]", "optim.steps=10", "data.reundistort=true",
+            "cameras.final_ba=none"]
+    whole = _distorted_refiner(tmp_path_factory, over).run()
+    first = _distorted_refiner(tmp_path_factory, over)
+    saved = {}
+    first.on_step = lambda r, info: r.request_stop() if info["step"] + 1 == stop_after else None
+    with pytest.raises(Interrupted):
+        first.run(checkpoint=lambda r: saved.update(state=r.state_dict()))
+    second = _distorted_refiner(tmp_path_factory, over)
+    second.load_state_dict(saved["state"])
+    resumed = second.run()
+    assert all(np.array_equal(whole.viewmats[k], resumed.viewmats[k]) for k in whole.viewmats)
+    assert whole.intrinsics == resumed.intrinsics
+    assert torch.equal(whole.splats.means, resumed.splats.means)
