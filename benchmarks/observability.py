@@ -14,6 +14,10 @@ feature tracks how well they pin the intrinsics down, with pycolmap's bundle adj
   fit; ``free_distortion_held`` the same with the reference's distortion held. Where the two fits
   differ by more than their deviations, the camera model, not the keypoints' noise, sets where the
   tracks put the principal point;
+* ``pp_signal``: the field that tells a principal point 2 px off from the turn that makes up for
+  it, beside what undistorting the photos about wrong intrinsics leaves that no pinhole camera
+  absorbs (rms and max over the image, full-resolution pixels);
+
 * for each ``--refined`` model: its errors against the reference (as ``refine-cameras eval``) and
   against the reference re-adjusted to the refined intrinsics (its intrinsics held, poses and points
   re-adjusted), which separates the pose error from the error the intrinsics' offset drags along.
@@ -41,7 +45,7 @@ import pycolmap
 
 from posesplat.metrics import (IntrinsicsFit, bundle_adjust, pose_errors, reprojection_errors, tracks_intrinsics,
                                with_cameras)
-from posesplat.scene import load_model, pinhole_intrinsics
+from posesplat.scene import load_model, pinhole_intrinsics, set_pinhole_intrinsics
 
 ROOT = Path(__file__).resolve().parents[1]
 FOX = ROOT.parent / "shared" / "data" / "fox" / "sparse" / "0"
@@ -87,6 +91,40 @@ def tracks_only(perturbed: pycolmap.Reconstruction, ref: pycolmap.Reconstruction
     return out
 
 
+def _beyond_pinhole(p: np.ndarray, q: np.ndarray) -> dict:
+    """How far the pixel map p -> q [N,2] is from any pinhole change (a scale and shift per axis,
+    fitted by least squares): rms and max of the rest (pixels)."""
+    rest = np.stack([q[:, a] - np.c_[p[:, a], np.ones(len(p))] @ np.linalg.lstsq(np.c_[p[:, a], np.ones(len(p))],
+                                                                                  q[:, a], rcond=None)[0]
+                     for a in (0, 1)], axis=1)
+    n = np.linalg.norm(rest, axis=1)
+    return {"rms_px": round(float(np.sqrt((n ** 2).mean())), 4), "max_px": round(float(n.max()), 4)}
+
+
+def pp_signal(cam: pycolmap.Camera, pp: float = 2.0) -> dict:
+    """What tells a principal point ``pp`` px off from the turn of the camera that makes up for it:
+    the turn moves pixel (u, v) (normalised) by pp * (u^2, u v) beyond the shift, which no pinhole
+    change absorbs. Beside it, what undistorting the photos about wrong intrinsics (the model's
+    distortion, taken about a principal point 10 px off or a focal length 3 % off) leaves that is no
+    pinhole camera. All at full resolution over the image."""
+    fx, fy, cx, cy = pinhole_intrinsics(cam)
+    xs, ys = np.meshgrid(np.linspace(0.02, 0.98, 28) * cam.width, np.linspace(0.02, 0.98, 48) * cam.height)
+    p = np.c_[xs.ravel(), ys.ravel()]
+    u, v = (p[:, 0] - cx) / fx, (p[:, 1] - cy) / fy
+    out = {f"turn_for_pp_{pp:g}px": _beyond_pinhole(p, p + pp * np.c_[u * u, u * v])}
+    K0 = np.array([fx, fy, cx, cy])
+    for name, K in (("undistorted_about_pp_10px_off_x", K0 + [0, 0, 10, 0]),
+                    ("undistorted_about_pp_10px_off_y", K0 + [0, 0, 0, 10]),
+                    ("undistorted_about_focal_3pct_off", K0 * [1.03, 1.03, 1, 1])):
+        wrong = pycolmap.Camera(model=cam.model_name, width=cam.width, height=cam.height,
+                                params=list(cam.params), camera_id=cam.camera_id)
+        set_pinhole_intrinsics(wrong, *K)
+        photo = cam.img_from_cam(np.c_[u, v, np.ones(len(u))])  # what the true camera sees at p
+        r = wrong.cam_from_img(photo)  # where the photo undistorted about K puts it
+        out[name] = _beyond_pinhole(p, np.c_[K[0] * r[:, 0] + K[2], K[1] * r[:, 1] + K[3]])
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, default=FOX, help="the reference COLMAP model")
@@ -105,6 +143,7 @@ def main() -> None:
         out["other_reference"] = {"model": str(a.other_reference), "against_reference": medians(e),
                                   "common_turn_deg": [round(v, 4) for v in c["deg"]],
                                   "common_turn_makes_up_for_pp_px": [round(v, 2) for v in c["as_pp_px"]]}
+    out["pp_signal"] = {cid: pp_signal(ref.camera(cid)) for cid in ref.cameras}
     out["held"] = [held(ref, focal=f) for f in (0.003, 0.01, 0.03)] + [held(ref, pp=p) for p in (2.0, 5.0, 10.0)]
     for key, distortion in (("free", True), ("free_distortion_held", False)):
         free, fits = tracks_intrinsics(ref, distortion=distortion)
