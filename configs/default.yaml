@@ -6,6 +6,8 @@ data:
   downscale: 4.0          # images are rendered at 1/downscale of full resolution (>= 1)
   cache_mb: 1024          # bound of the decoded-image cache, MiB
   max_images: 0           # use at most this many images; 0 = all
+  reundistort: false      # re-undistort the photos about the refined intrinsics at each restart
+                          # and after the final adjustment (measured: no gain on fox; README)
 
 splats:
   sh_degree: 3            # final spherical-harmonics degree (0..3)
