@@ -82,13 +82,15 @@ def test_camera_polish_of_poses_only_holds_the_intrinsics(tmp_path_factory):
     assert not torch.equal(r.cams.viewmats().detach(), V)
 
 
-def _resumed_ends_as_whole(tmp_path_factory, over, stop_after):
+def _resumed_ends_as_whole(tmp_path_factory, over, stop_after, make=None):
     """Run ``over`` whole; run it again stopped after step ``stop_after`` and resumed from the
-    checkpoint's state; assert both end with the same bits. Returns the whole run's result."""
+    checkpoint's state; assert both end with the same bits. Returns the whole run's result.
+    ``make(tmp_path_factory, overrides)`` builds each Refiner (default: on the demo)."""
     from posesplat.refine import Interrupted
 
-    whole = _demo_refiner(tmp_path_factory, over).run()
-    first = _demo_refiner(tmp_path_factory, over)
+    make = make or _demo_refiner
+    whole = make(tmp_path_factory, over).run()
+    first = make(tmp_path_factory, over)
     saved = {}
 
     def stop(r, info):
@@ -99,7 +101,7 @@ def _resumed_ends_as_whole(tmp_path_factory, over, stop_after):
     with pytest.raises(Interrupted):
         first.run(checkpoint=lambda r: saved.update(state=r.state_dict()))
     assert saved["state"]["step"] == stop_after
-    second = _demo_refiner(tmp_path_factory, over)
+    second = make(tmp_path_factory, over)
     second.load_state_dict(saved["state"])
     resumed = second.run()
     assert all(np.array_equal(whole.viewmats[k], resumed.viewmats[k]) for k in whole.viewmats)
@@ -463,19 +465,7 @@ def test_reundistort_remakes_the_photos_about_the_intrinsics_at_each_restart_and
 
 @pytest.mark.parametrize("stop_after", [5, 7])
 def test_a_resumed_run_with_reundistort_ends_bit_for_bit_as_an_uninterrupted_one(tmp_path_factory, stop_after):
-    from posesplat.refine import Interrupted
-
+    """The distorted demo, photos re-made at the restart of step 6; stopped before it or after it."""
     over = ["cameras.warmup=2", "splats.restart_at=[6]", "optim.steps=10", "data.reundistort=true",
             "cameras.final_ba=none"]
-    whole = _distorted_refiner(tmp_path_factory, over).run()
-    first = _distorted_refiner(tmp_path_factory, over)
-    saved = {}
-    first.on_step = lambda r, info: r.request_stop() if info["step"] + 1 == stop_after else None
-    with pytest.raises(Interrupted):
-        first.run(checkpoint=lambda r: saved.update(state=r.state_dict()))
-    second = _distorted_refiner(tmp_path_factory, over)
-    second.load_state_dict(saved["state"])
-    resumed = second.run()
-    assert all(np.array_equal(whole.viewmats[k], resumed.viewmats[k]) for k in whole.viewmats)
-    assert whole.intrinsics == resumed.intrinsics
-    assert torch.equal(whole.splats.means, resumed.splats.means)
+    _resumed_ends_as_whole(tmp_path_factory, over, stop_after, make=_distorted_refiner)
