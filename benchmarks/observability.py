@@ -94,9 +94,10 @@ def tracks_only(perturbed: pycolmap.Reconstruction, ref: pycolmap.Reconstruction
 def _beyond_pinhole(p: np.ndarray, q: np.ndarray) -> dict:
     """How far the pixel map p -> q [N,2] is from any pinhole change (a scale and shift per axis,
     fitted by least squares): rms and max of the rest (pixels)."""
-    rest = np.stack([q[:, a] - np.c_[p[:, a], np.ones(len(p))] @ np.linalg.lstsq(np.c_[p[:, a], np.ones(len(p))],
-                                                                                  q[:, a], rcond=None)[0]
-                     for a in (0, 1)], axis=1)
+    rest = np.empty_like(q)
+    for a in (0, 1):
+        A = np.c_[p[:, a], np.ones(len(p))]
+        rest[:, a] = q[:, a] - A @ np.linalg.lstsq(A, q[:, a], rcond=None)[0]
     n = np.linalg.norm(rest, axis=1)
     return {"rms_px": round(float(np.sqrt((n ** 2).mean())), 4), "max_px": round(float(n.max()), 4)}
 

@@ -11,7 +11,7 @@ import math
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
@@ -207,20 +207,20 @@ class Refiner:
         self.ba_report: Optional[dict] = None  # what cameras.final_ba did (adjust_to_tracks)
         self.ba_s = self.ba_splats_s = 0.0  # seconds in it and in the splat-only steps after it
 
-    def _undistort_to(self, K: Optional[torch.Tensor]) -> None:
-        """The photos undistorted to the intrinsics ``K`` [C,4] (full resolution, camera order), or
-        to the model's where None; the loss's cached pixel weights follow."""
+    def _undistort_to(self, K: Optional[Mapping[int, Sequence[float]]]) -> None:
+        """The photos undistorted to the intrinsics ``K`` (camera id -> full-resolution fx, fy, cx,
+        cy), or to the model's where None; the loss's cached pixel weights follow."""
         changed = False
-        for k, cid in enumerate(sorted(self.scene.cameras)):
-            target = self.scene.cameras[cid].full_intrinsics if K is None else K[k].tolist()
-            changed |= self.scene.undistort_with(cid, target)
+        for cid in sorted(self.scene.cameras):
+            changed |= self.scene.undistort_with(cid, self.scene.cameras[cid].full_intrinsics if K is None else K[cid])
         if changed:
             self._weight_cache.clear()
 
     def reundistort(self) -> None:
         """With ``data.reundistort``, the photos undistorted afresh about the current intrinsics."""
         if self.cfg.data.reundistort:
-            self._undistort_to(self.cams.camera_intrinsics().detach())
+            K = self.cams.camera_intrinsics().detach()
+            self._undistort_to({cid: K[k].tolist() for k, cid in enumerate(sorted(self.scene.cameras))})
 
     def _seed_splats(self) -> Splats:
         s = self.cfg.splats
@@ -694,9 +694,8 @@ class Refiner:
         self.skipped, self.warmup_eval = list(st["skipped"]), st["warmup_eval"]
         self.polish_s = float(st.get("polish_s", 0.0))
         self.lm_s = float(st.get("lm_s", 0.0))
-        for cid, K in st.get("undistort", {}).items():
-            self.scene.undistort_with(int(cid), K)
-        self._weight_cache.clear()
+        if "undistort" in st:
+            self._undistort_to({int(cid): K for cid, K in st["undistort"].items()})
 
     @torch.no_grad()
     def finish(self, train_s: float) -> RefineResult:
