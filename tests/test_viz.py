@@ -168,6 +168,16 @@ def test_logging_overhead(run):
     assert 0 < t["logging"] < 0.1 * t["train"], t
 
 
+def test_report_names_what_the_bits_depend_on(run):
+    """Outputs are the same bits for any thread count, not across CPUs: torch picks its kernels by the
+    vector unit, so the report says which one ran."""
+    import torch
+
+    env = run[1]["environment"]
+    assert env["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and env["torch"] == torch.__version__
+    assert env["threads"] >= 1 and isinstance(env["cpu"], str)
+
+
 @pytest.fixture(scope="module")
 def scene(run):
     from posesplat.scene import Scene
