@@ -39,7 +39,9 @@ target_link_libraries(_C PRIVATE Threads::Threads)
 if(NOT MSVC)
   # no -ffast-math: results must stay IEEE so that float64 gradchecks and bitwise tests hold
   # -ffp-contract=off: vector and scalar code round alike, so backward replays forward exactly
+  # -fno-trapping-math (no value changes): lets GCC if-convert the compositing loops, which it
+  # must do to vectorise them with AVX2 (without it they ran scalar on AVX2 machines)
   target_compile_options(_C PRIVATE -O3 ${POSESPLAT_ARCH_FLAGS} -ffp-contract=off -fno-math-errno
-                         -fopenmp-simd -Wall)
+                         -fno-trapping-math -fopenmp-simd -Wall)
 endif()
 install(TARGETS _C LIBRARY DESTINATION posesplat)

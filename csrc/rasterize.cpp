@@ -129,12 +129,15 @@ inline void forward_chunk(T* __restrict Tt, T* __restrict Cr, T* __restrict Cg, 
 #pragma omp simd simdlen(8)
   for (int l = 0; l < kLanes; ++l) {
     const T dx = mx - (px0 + T(l));
-    const T al = std::min(amax, o * comp_exp(power_at(A, bdy, cdy, dx)));
+    const T oe = o * comp_exp(power_at(A, bdy, cdy, dx));
+    const T al = std::min(amax, oe);
     const T tp = Tt[l];
     const T nt = tp * (T(1) - al);
-    const bool live = al >= amin && dn[l] == T(0);
-    const bool stop = live && nt < tstop;
-    const bool blend = live && !stop;
+    // oe, not al, against amin (the same for any number, as amax > amin): a test on al lets the
+    // compiler thread it through the min into a mask select that AVX2 cannot vectorise
+    const bool live = (oe >= amin) & (dn[l] == T(0));
+    const bool stop = live & (nt < tstop);
+    const bool blend = live & !stop;
     const T w = blend ? al * tp : T(0);
     Cr[l] += w * cr;
     Cg[l] += w * cg;
@@ -180,9 +183,9 @@ inline void backward_chunk(BackTile<T>& bt, const int p0, const T mx, const T px
     const T al = std::min(amax, oe);
     const T tp = Tt[l];
     const T nt = tp * (T(1) - al);
-    const bool live = al >= amin && dn[l] == T(0);
-    const bool stop = live && nt < tstop;
-    const bool blend = live && !stop;
+    const bool live = (oe >= amin) & (dn[l] == T(0));  // as in forward_chunk
+    const bool stop = live & (nt < tstop);
+    const bool blend = live & !stop;
     const T w = blend ? al * tp : T(0);
     const T inv = T(1) / (T(1) - al);
     // S = fin - acc: everything behind this Gaussian, background included
@@ -193,7 +196,7 @@ inline void backward_chunk(BackTile<T>& bt, const int p0, const T mx, const T px
     T dLda = gi0[l] * (tp * c0 - (fin0[l] - a0) * inv) + gi1[l] * (tp * c1 - (fin1[l] - a1) * inv) +
              gi2[l] * (tp * c2 - (fin2[l] - a2) * inv);
     dLda -= gT[l] * Tf[l] * inv;
-    const bool grad_o = blend && oe < amax;  // the 0.99 clamp has zero gradient
+    const bool grad_o = blend & (oe < amax);  // the 0.99 clamp has zero gradient
     const T dpw = grad_o ? dLda * al : T(0);
     ga[0][l] += dpw * -(A * dx + B * dy);
     ga[1][l] += dpw * -(B * dx + C * dy);
