@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -26,6 +24,7 @@ import torch
 
 import posesplat
 from posesplat import reference
+from posesplat.environment import describe
 
 ROOT = Path(__file__).resolve().parents[1]
 BUILDER = ROOT.parent / "shared" / "bench" / "garden_init.py"
@@ -100,8 +99,7 @@ def main() -> None:
     d = load_scene(opts.scene)
     torch.set_num_threads(1)  # torch's own threads would compete with the kernels' for the cores
     result = {"scene": "garden-init", "gaussians": int(d["means"].shape[0]),
-              "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()},
-              "torch": torch.__version__, "runs": opts.runs, "resolutions": {}}
+              "machine": describe(), "runs": opts.runs, "resolutions": {}}
     old = posesplat.get_num_threads()
     for scale in ("1x", "2x"):
         fa, ba = inputs(d, scale, False), inputs(d, scale, True)

@@ -276,4 +276,19 @@ NB_MODULE(_C, m) {
   m.def("set_num_threads", &set_num_threads, nb::arg("n"), "Threads used by the kernels");
   m.def("get_num_threads", &num_threads);
   m.attr("TILE_SIZE") = kTile;
+  // the widest vector unit the kernels were compiled for (-march=native picks it): their speed
+  // depends on it, their bits do not (IEEE, no contraction)
+#if defined(__AVX512F__)
+  m.attr("SIMD") = "avx512f";
+#elif defined(__AVX2__)
+  m.attr("SIMD") = "avx2";
+#elif defined(__AVX__)
+  m.attr("SIMD") = "avx";
+#elif defined(__SSE2__)
+  m.attr("SIMD") = "sse2";
+#elif defined(__ARM_NEON)
+  m.attr("SIMD") = "neon";
+#else
+  m.attr("SIMD") = "none";
+#endif
 }

@@ -17,7 +17,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import shutil
 import signal
 import sys
@@ -27,6 +26,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from .atomic import temp_dir
+from .environment import describe
 from .errors import InputError
 
 SUBCOMMANDS = ("perturb", "eval", "experiment", "view")
@@ -152,22 +152,6 @@ def _publish(stage: Path, out: Path) -> None:
     os.replace(stage, out)
 
 
-def _environment(threads: int) -> dict:
-    """What the run's bits depend on besides its inputs: torch picks its CPU kernels by the vector
-    unit (``cpu_capability``), so another CPU gives other low bits and, over a long fit, other figures."""
-    import torch
-
-    cpu = platform.processor()
-    try:  # Linux names the CPU here; platform.processor() is often empty there
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return {"python": platform.python_version(), "machine": platform.machine(), "cpu": cpu,
-            "torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "threads": threads}
-
-
 def _write_json(path: Path, obj) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(obj, indent=1, default=float))
@@ -267,7 +251,7 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
         report["time_s"]["total"] = time.perf_counter() - t_start
         import resource
 
-        report["environment"] = _environment(cfg.optim.threads or os.cpu_count())
+        report["environment"] = describe(cfg.optim.threads or os.cpu_count())
         # ru_maxrss: kilobytes on Linux, bytes on macOS
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         report["peak_memory_mb"] = rss / (1 << 20 if sys.platform == "darwin" else 1 << 10)

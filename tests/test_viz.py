@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import socket
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -176,6 +177,11 @@ def test_report_names_what_the_bits_depend_on(run):
     env = run[1]["environment"]
     assert env["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and env["torch"] == torch.__version__
     assert env["threads"] >= 1 and isinstance(env["cpu"], str)
+    # the kernels' vector unit, from the compiler's macros, is one the CPU has (else they would not run)
+    assert env["kernels_simd"] in ("avx512f", "avx2", "avx", "sse2", "neon", "none")
+    if env["kernels_simd"] != "none" and sys.platform.startswith("linux") and env["machine"] == "x86_64":
+        flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
+        assert env["kernels_simd"] in flags, (env["kernels_simd"], "not among the CPU's flags")
 
 
 @pytest.fixture(scope="module")
