@@ -133,8 +133,9 @@ inline void forward_chunk(T* __restrict Tt, T* __restrict Cr, T* __restrict Cg, 
     const T al = std::min(amax, oe);
     const T tp = Tt[l];
     const T nt = tp * (T(1) - al);
-    // oe, not al, against amin (the same for any number, as amax > amin): a test on al lets the
-    // compiler thread it through the min into a mask select that AVX2 cannot vectorise
+    // oe, not al, against amin (the same for every number, as amax > amin; a NaN oe now skips the
+    // Gaussian instead of blending it at amax): a test on al lets the compiler thread it through
+    // the min into a mask select that AVX2 cannot vectorise
     const bool live = (oe >= amin) & (dn[l] == T(0));
     const bool stop = live & (nt < tstop);
     const bool blend = live & !stop;
