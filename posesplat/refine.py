@@ -324,7 +324,8 @@ class Refiner:
         params = list(self.splats.parameters()) + list(self.cams.parameters()) + [self.background]
         if self.exposure is not None:
             params.append(self.exposure)
-        return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
+        # max |g| is finite exactly when every element is (amax propagates NaN): 2 passes, not 5
+        return all(p.grad is None or p.grad.numel() == 0 or bool(torch.isfinite(p.grad.abs().amax())) for p in params)
 
     def _zero_grad(self) -> None:
         self.opt.zero_grad(set_to_none=True)

@@ -469,3 +469,30 @@ def test_a_resumed_run_with_reundistort_ends_bit_for_bit_as_an_uninterrupted_one
     over = ["cameras.warmup=2", "splats.restart_at=[6]", "optim.steps=10", "data.reundistort=true",
             "cameras.final_ba=none"]
     _resumed_ends_as_whole(tmp_path_factory, over, stop_after, make=_distorted_refiner)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_a_step_with_a_non_finite_gradient_changes_nothing_and_is_reported(tmp_path_factory, bad):
+    """The loss is finite but one gradient element is not: the step is skipped (no splat, camera or
+    optimiser state moves) and recorded, whichever kind of non-finite number it is."""
+    demo = _demo_dir(tmp_path_factory)
+    cfg = apply_overrides(load_config(None), ["cameras.warmup=0", "data.downscale=4", "optim.threads=1",
+                                              "splats.densify_from=1000", "splats.densify_until=1000"])
+    r = Refiner(Scene.load(demo / "sparse" / "0", demo / "images", downscale=4), cfg)
+    r.train_step(0, 0)
+    before = {k: v.detach().clone() for k, v in r.splats.params().items()}
+    cams = r.cams.viewmats().detach().clone()
+    intr = r.cams.camera_intrinsics().detach().clone()
+
+    def poison(g):
+        g = g.clone()
+        g.view(-1)[len(g.view(-1)) // 2] = bad  # one element, mid-tensor
+        return g
+
+    handle = r.splats.sh0.register_hook(poison)
+    info = r.train_step(1, 1)
+    handle.remove()
+    assert info.get("skipped") and r.skipped[-1]["why"] == "non-finite loss or gradient"
+    assert all(torch.equal(before[k], v.detach()) for k, v in r.splats.params().items())
+    assert torch.equal(cams, r.cams.viewmats().detach()) and torch.equal(intr, r.cams.camera_intrinsics().detach())
+    assert not r.train_step(2, 2).get("skipped"), "the next step trains again"
