@@ -118,6 +118,15 @@ inline T power_at(T A, T bdy, T cdy, T dx) {
   return T(-0.5) * A * dx * dx - bdy * dx + cdy;
 }
 
+// Whether this Gaussian reaches a pixel still open (forward and backward share it, as power_at):
+// oe = o * exp(power) is tested, not the clamped alpha. The same for every number (the clamp 0.99 >
+// 1/255; a NaN oe skips the Gaussian), and a test on the clamped alpha lets the compiler thread it
+// through the min into a mask select that AVX2 cannot vectorise.
+template <typename T>
+inline bool reaches(T oe, T done) {
+  return (oe >= T(kAlphaMin)) & (done == T(0));
+}
+
 // Forward over one 8-pixel chunk; per-lane counts of stopped and blended pixels are added to
 // lane arrays (summed once per Gaussian, not per chunk).
 template <typename T>
@@ -125,7 +134,7 @@ inline void forward_chunk(T* __restrict Tt, T* __restrict Cr, T* __restrict Cg, 
                           T* __restrict dn, const T mx, const T px0, const T A, const T bdy,
                           const T cdy, const T o, const T cr, const T cg, const T cb,
                           T* __restrict stops, T* __restrict blends) {
-  const T amin = T(kAlphaMin), amax = T(kAlphaMax), tstop = T(kTStop);
+  const T amax = T(kAlphaMax);
 #pragma omp simd simdlen(8)
   for (int l = 0; l < kLanes; ++l) {
     const T dx = mx - (px0 + T(l));
@@ -133,11 +142,8 @@ inline void forward_chunk(T* __restrict Tt, T* __restrict Cr, T* __restrict Cg, 
     const T al = std::min(amax, oe);
     const T tp = Tt[l];
     const T nt = tp * (T(1) - al);
-    // oe, not al, against amin (the same for every number, as amax > amin; a NaN oe now skips the
-    // Gaussian instead of blending it at amax): a test on al lets the compiler thread it through
-    // the min into a mask select that AVX2 cannot vectorise
-    const bool live = (oe >= amin) & (dn[l] == T(0));
-    const bool stop = live & (nt < tstop);
+    const bool live = reaches(oe, dn[l]);
+    const bool stop = live & (nt < T(kTStop));
     const bool blend = live & !stop;
     const T w = blend ? al * tp : T(0);
     Cr[l] += w * cr;
@@ -161,7 +167,7 @@ template <typename T>
 inline void backward_chunk(BackTile<T>& bt, const int p0, const T mx, const T px0, const T A,
                            const T B, const T C, const T dy, const T bdy, const T cdy, const T o,
                            const T* col, T (*__restrict ga)[kLanes], T* __restrict stops) {
-  const T amin = T(kAlphaMin), amax = T(kAlphaMax), tstop = T(kTStop);
+  const T amax = T(kAlphaMax);
   T* __restrict Tt = bt.Tt + p0;
   T* __restrict dn = bt.dn + p0;
   T* __restrict acc0 = bt.acc[0] + p0;
@@ -184,8 +190,8 @@ inline void backward_chunk(BackTile<T>& bt, const int p0, const T mx, const T px
     const T al = std::min(amax, oe);
     const T tp = Tt[l];
     const T nt = tp * (T(1) - al);
-    const bool live = (oe >= amin) & (dn[l] == T(0));  // as in forward_chunk
-    const bool stop = live & (nt < tstop);
+    const bool live = reaches(oe, dn[l]);
+    const bool stop = live & (nt < T(kTStop));
     const bool blend = live & !stop;
     const T w = blend ? al * tp : T(0);
     const T inv = T(1) / (T(1) - al);

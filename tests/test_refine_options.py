@@ -486,7 +486,7 @@ def test_a_step_with_a_non_finite_gradient_changes_nothing_and_is_reported(tmp_p
 
     def poison(g):
         g = g.clone()
-        g.view(-1)[len(g.view(-1)) // 2] = bad  # one element, mid-tensor
+        g.view(-1)[g.numel() // 2] = bad  # one element, mid-tensor
         return g
 
     handle = r.splats.sh0.register_hook(poison)

@@ -180,7 +180,8 @@ def test_report_names_what_the_bits_depend_on(run):
     # the kernels' vector unit, from the compiler's macros, is one the CPU has (else they would not run)
     assert env["kernels_simd"] in ("avx512f", "avx2", "avx", "sse2", "neon", "none")
     if env["kernels_simd"] != "none" and sys.platform.startswith("linux") and env["machine"] == "x86_64":
-        flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
+        with open("/proc/cpuinfo") as f:
+            flags = next(line for line in f if line.startswith("flags")).split()
         assert env["kernels_simd"] in flags, (env["kernels_simd"], "not among the CPU's flags")
 
 
