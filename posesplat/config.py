@@ -112,6 +112,9 @@ class SplatsConfig:
     sh_every: int = 400  # raise the active SH degree every N steps
     init_opacity: float = 0.1
     knn: int = 3
+    # factor on the kNN scale of the seeded Gaussians: blobs as wide as the gaps between sparse
+    # points render the scene fatter than it is, and the focal length shrinks to match (demo)
+    init_scale: float = 1.0
     strategy: Literal["3dgs", "mcmc", "none"] = "3dgs"
     densify_from: int = 200
     densify_until: int = 2500  # the splats of the last restart (2000) densify too
@@ -138,6 +141,7 @@ class SplatsConfig:
         c.greater("sh_every", 0)
         c.open_interval("init_opacity", 0.0, 1.0)
         c.greater("knn", 0)
+        c.greater("init_scale", 0.0)
         c.at_least("densify_from", 0)
         c.at_least("densify_until", 0)
         c.greater("densify_every", 0)

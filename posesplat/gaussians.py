@@ -152,7 +152,7 @@ class Splats(nn.Module):
     # ---------------------------------------------------------------- construction
     @classmethod
     def from_points(cls, xyz, rgb, sh_degree: int = 3, init_opacity: float = 0.1, knn: int = 3,
-                    dtype: torch.dtype = torch.float32) -> "Splats":
+                    init_scale: float = 1.0, dtype: torch.dtype = torch.float32) -> "Splats":
         """One isotropic Gaussian per point (e.g. a COLMAP sparse cloud).
 
         Args:
@@ -163,6 +163,7 @@ class Splats(nn.Module):
             knn: the scale is the mean Euclidean distance to the ``knn`` nearest other points
                 (scipy cKDTree; duplicates count, at distance 0), floored at 1e-7. With fewer
                 than ``knn + 1`` points the available neighbours are used; a lone point gets 0.01.
+            init_scale: factor on that scale, a lone point's too (gsplat's ``init_scale``), > 0.
             dtype: float32 (default) or float64.
         """
         from scipy.spatial import cKDTree
@@ -179,6 +180,8 @@ class Splats(nn.Module):
             raise ValueError(f"init_opacity must be in (0, 1), got {init_opacity}")
         if int(knn) < 1:
             raise ValueError(f"knn must be >= 1, got {knn}")
+        if not (init_scale > 0 and math.isfinite(init_scale)):
+            raise ValueError(f"init_scale must be a positive finite number, got {init_scale}")
         if not np.isfinite(pts).all():
             raise ValueError("xyz must be finite")
         p = pts.shape[0]
@@ -188,7 +191,7 @@ class Splats(nn.Module):
             scale = dist[:, 1:].mean(axis=1)  # column 0: the point itself (or a duplicate, at 0)
         else:
             scale = np.full(p, 0.01)
-        scale = np.maximum(scale, 1e-7)
+        scale = np.maximum(scale * float(init_scale), 1e-7)
         n_rest = (int(sh_degree) + 1) ** 2 - 1
         means = torch.from_numpy(pts).to(dtype)
         log_scales = torch.from_numpy(np.log(scale)).to(dtype)[:, None].repeat(1, 3)

@@ -224,7 +224,8 @@ class Refiner:
 
     def _seed_splats(self) -> Splats:
         s = self.cfg.splats
-        return Splats.from_points(*self.seed_points, sh_degree=s.sh_degree, init_opacity=s.init_opacity, knn=s.knn)
+        return Splats.from_points(*self.seed_points, sh_degree=s.sh_degree, init_opacity=s.init_opacity, knn=s.knn,
+                                  init_scale=s.init_scale)
 
     def restart_splats(self) -> None:
         """Splats seeded afresh from the SfM points, with a fresh optimiser and densification

@@ -196,6 +196,7 @@ def test_missing_file_and_bad_yaml(tmp_path):
         ("data:\n  max_images: -1\n", "data.max_images"),
         ("splats:\n  sh_degree: 4\n", "splats.sh_degree"),
         ("splats:\n  init_opacity: 1.0\n", "splats.init_opacity"),
+        ("splats:\n  init_scale: 0\n", "splats.init_scale"),
         ("splats:\n  strategy: adc\n", "splats.strategy"),
         ("splats:\n  lr_means: -1.0e-4\n", "splats.lr_means"),
         ("splats:\n  densify_from: 500\n  densify_until: 100\n", "splats.densify_until"),

@@ -53,6 +53,19 @@ def test_from_points_scale_is_knn_mean_distance():
     assert torch.allclose(s0.opacities.detach(), torch.full((300,), 0.5))
 
 
+def test_from_points_init_scale_multiplies_the_knn_scale():
+    g = torch.Generator().manual_seed(1)
+    xyz, rgb = torch.rand(50, 3, generator=g), torch.rand(50, 3, generator=g)
+    base, small = Splats.from_points(xyz, rgb), Splats.from_points(xyz, rgb, init_scale=0.1)
+    assert torch.allclose(small.scales.detach(), 0.1 * base.scales.detach(), rtol=1e-6)
+    assert torch.equal(small.means, base.means) and torch.equal(small.sh0, base.sh0)
+    lone = Splats.from_points(xyz[:1], rgb[:1], init_scale=0.5)
+    assert torch.allclose(lone.scales.detach(), torch.full((1, 3), 0.005))
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="init_scale"):
+            Splats.from_points(xyz, rgb, init_scale=bad)
+
+
 def test_render_args_and_the_colour_of_one_big_gaussian():
     rgb = torch.tensor([[0.2, 0.6, 0.9]])
     s = Splats.from_points(torch.tensor([[0.0, 0.0, 2.0]]), rgb, sh_degree=3, init_opacity=0.7)

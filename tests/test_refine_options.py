@@ -37,6 +37,18 @@ def test_hold_means_until_keeps_the_splat_centres_then_lets_them_go(tmp_path_fac
     assert not torch.equal(r.splats.means.detach(), start), "the centres stayed held after the step"
 
 
+def test_init_scale_seeds_and_restarts_the_splats_that_much_smaller(tmp_path_factory):
+    demo = _demo_dir(tmp_path_factory)
+    scene = Scene.load(demo / "sparse" / "0", demo / "images", downscale=4)
+    over = ["data.downscale=4", "optim.threads=1"]
+    base = Refiner(scene, apply_overrides(load_config(None), over))
+    small = Refiner(scene, apply_overrides(load_config(None), over + ["splats.init_scale=0.25"]))
+    want = base.splats.scales.detach() * 0.25
+    assert torch.allclose(small.splats.scales.detach(), want, rtol=1e-6)
+    small.restart_splats()
+    assert torch.allclose(small.splats.scales.detach(), want, rtol=1e-6), "a restart seeds at the kNN size again"
+
+
 def _demo_refiner(tmp_path_factory, overrides):
     demo = _demo_dir(tmp_path_factory)
     cfg = apply_overrides(load_config(None), ["data.downscale=2", "optim.threads=1", "splats.densify_from=1000",
