@@ -14,7 +14,7 @@ splats:
   sh_every: 400           # raise the active SH degree by one every N steps
   init_opacity: 0.1       # opacity of the Gaussians seeded from the COLMAP points, in (0, 1)
   knn: 3                  # initial scale from the mean distance to this many nearest points
-  init_scale: 1.0         # factor on that scale (> 0); the demo uses 0.1 (README)
+  init_scale: 1.0         # factor on that scale (> 0); the demo's sparse points use 0.1, fox is worse at it (README)
   strategy: 3dgs          # densification: 3dgs | mcmc | none
   densify_from: 200       # first step that densifies
   densify_until: 2500     # last step that densifies (>= densify_from); after the last restart too
