@@ -152,7 +152,7 @@ class Splats(nn.Module):
     # ---------------------------------------------------------------- construction
     @classmethod
     def from_points(cls, xyz, rgb, sh_degree: int = 3, init_opacity: float = 0.1, knn: int = 3,
-                    init_scale: float = 1.0, dtype: torch.dtype = torch.float32) -> "Splats":
+                    dtype: torch.dtype = torch.float32, init_scale: float = 1.0) -> "Splats":
         """One isotropic Gaussian per point (e.g. a COLMAP sparse cloud).
 
         Args:
@@ -163,8 +163,8 @@ class Splats(nn.Module):
             knn: the scale is the mean Euclidean distance to the ``knn`` nearest other points
                 (scipy cKDTree; duplicates count, at distance 0), floored at 1e-7. With fewer
                 than ``knn + 1`` points the available neighbours are used; a lone point gets 0.01.
-            init_scale: factor on that scale, a lone point's too (gsplat's ``init_scale``), > 0.
             dtype: float32 (default) or float64.
+            init_scale: factor on that scale, a lone point's too (gsplat's ``init_scale``), > 0.
         """
         from scipy.spatial import cKDTree
 
