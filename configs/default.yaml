@@ -26,9 +26,10 @@ splats:
   learn_background: true  # a learned constant colour behind the splats (sky, walls beyond the points)
   lr_means: 1.6e-4        # learning rates (>= 0)
   hold_means_until: 0     # splat centres held (lr 0) before this step: the cameras move against the SfM geometry
-  restart_at: [500, 1000, 1500, 2000]  # steps at which the splats start again from the SfM points,
-                          # cameras kept: splats grown on camera errors lock part of them in (fox: principal
-                          # point 1.1-2.2 px off with four, 1.7-3.1 with three, 2.1-4.7 without); [] = never;
+  restart_at: [300, 600, 900, 1200, 1500, 2000]  # steps at which the splats start again from the SfM
+                          # points, cameras kept: splats grown on camera errors lock part of them in, and the
+                          # principal point comes back about 1 px per restart (fox, six perturbations: mean
+                          # 2.1 px off with these six, 2.6 with four at 500-2000; docs/accuracy.md); [] = never;
                           # steps past the end are ignored; none where most images have a camera of their own
   lr_scales: 5.0e-3
   lr_quats: 1.0e-3

@@ -11,7 +11,7 @@ splats:
   densify_until: 60
   densify_every: 20
   max_gaussians: 20000
-  restart_at: []          # the default's [500, 1000, 1500, 2000] are past this run's end
+  restart_at: []          # no restarts in so short a run (the default's start at step 300)
 
 cameras:
   warmup: 20

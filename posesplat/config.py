@@ -129,7 +129,7 @@ class SplatsConfig:
     # steps at which the splats start again from the SfM points (cameras, background, exposure kept):
     # splats grown on the input's camera errors lock part of them in; fresh ones let the cameras go on
     # (steps at or after optim.steps are ignored, as densify_until past the end is)
-    restart_at: list[int] = field(default_factory=lambda: [500, 1000, 1500, 2000])
+    restart_at: list[int] = field(default_factory=lambda: [300, 600, 900, 1200, 1500, 2000])
     lr_scales: float = 5e-3
     lr_quats: float = 1e-3
     lr_opacity: float = 5e-2

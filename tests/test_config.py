@@ -63,7 +63,7 @@ def test_defaults():
     assert not cfg.cameras.tie_fx_fy and cfg.cameras.fixed_images == [] and cfg.cameras.fixed_cameras == []
     assert cfg.cameras.warmup == 50 and cfg.cameras.lr_decay == 0.1 and cfg.cameras.condition
     assert cfg.cameras.lone_camera_warmup == 300
-    assert cfg.splats.restart_at == [500, 1000, 1500, 2000]
+    assert cfg.splats.restart_at == [300, 600, 900, 1200, 1500, 2000]
     assert cfg.optim.steps == 3000 and cfg.optim.coarse_to_fine == [2, 1]
     assert cfg.optim.l1_weight == 0.8 and cfg.optim.ssim_weight == 0.2
     assert cfg.run.log_every == 50 and cfg.rerun.enabled and cfg.rerun.image_max_px == 256
