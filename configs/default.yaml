@@ -29,7 +29,7 @@ splats:
   restart_at: [300, 600, 900, 1200, 1500, 2000]  # steps at which the splats start again from the SfM
                           # points, cameras kept: splats grown on camera errors lock part of them in, and the
                           # principal point comes back about 1 px per restart (fox, six perturbations: mean
-                          # 2.1 px off with these six, 2.6 with four at 500-2000; docs/accuracy.md); [] = never;
+                          # 1.9 px off with these six, 2.5 with four at 500-2000; docs/accuracy.md); [] = never;
                           # steps past the end are ignored; none where most images have a camera of their own
   lr_scales: 5.0e-3
   lr_quats: 1.0e-3
