@@ -7,14 +7,14 @@ data:
   cache_mb: 1024          # bound of the decoded-image cache, MiB
   max_images: 0           # use at most this many images; 0 = all
   reundistort: false      # re-undistort the photos about the refined intrinsics at each restart
-                          # and after the final adjustment (measured: no gain on fox; README)
+                          # and after the final adjustment (measured: no gain on fox; docs/accuracy.md)
 
 splats:
   sh_degree: 3            # final spherical-harmonics degree (0..3)
   sh_every: 400           # raise the active SH degree by one every N steps
   init_opacity: 0.1       # opacity of the Gaussians seeded from the COLMAP points, in (0, 1)
   knn: 3                  # initial scale from the mean distance to this many nearest points
-  init_scale: 1.0         # factor on that scale (> 0); the demo's sparse points use 0.1, fox is worse at it (README)
+  init_scale: 1.0         # factor on that scale (> 0); the demo's sparse points use 0.1, fox is worse at it (docs/accuracy.md)
   strategy: 3dgs          # densification: 3dgs | mcmc | none
   densify_from: 200       # first step that densifies
   densify_until: 2500     # last step that densifies (>= densify_from); after the last restart too

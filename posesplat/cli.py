@@ -36,7 +36,7 @@ SUBCOMMANDS = ("perturb", "eval", "experiment", "view")
 # No final bundle adjustment: its principal point stays 4.4 px off, and on 240x180 photos the poses
 # adjusted to it turn 1.1 deg to match (rotation 1.10 deg against 0.44; translation 0.0015 against 0.0100).
 # Seeds a tenth of their kNN size: blobs as wide as the gaps between its sparse points render the
-# scene fatter and fx shrank to match (2.70 % off at 1.0, 1.23 % at 0.1; README, the demo scene).
+# scene fatter and fx shrank to match (2.70 % off at 1.0, 1.23 % at 0.1; docs/demo.md).
 DEMO_OVERRIDES = [
     "data.downscale=1", "optim.steps=900", "optim.coarse_to_fine=[2,1]", "cameras.warmup=150",
     "splats.sh_degree=1", "splats.densify_from=100", "splats.densify_until=600", "splats.init_scale=0.1",

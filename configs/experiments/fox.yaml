@@ -23,7 +23,7 @@ variants:
           cameras.final_ba=none, "splats.restart_at=[]", splats.densify_until=2000]  # = configs/poses-only.yaml
   - name: photometric   # the cameras as the photometric fit leaves them: no final bundle adjustment
     set: [cameras.final_ba=none]
-  - name: held-centres   # splat centres held at the SfM points, cameras start early (README: Accuracy)
+  - name: held-centres   # splat centres held at the SfM points, cameras start early (docs/accuracy.md)
     set: [splats.lr_means=0, cameras.warmup=50]
   - name: late-cameras   # the warm-up before 2026-12-16: 300 splat-only steps
     set: [cameras.warmup=300]
