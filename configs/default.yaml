@@ -65,6 +65,9 @@ cameras:
                           # not where most images have a camera of their own (their intrinsics are too loose)
   final_ba_splat_steps: 300  # splat-only steps after it, cameras held, so the splats fit the adjusted cameras
                           # (fox: 23.5 dB; 600 steps 23.7, 1200 23.9, each 300 about a minute on 2 cores)
+  lone_pp_from_tracks: 1.0 # with poses+focal: a camera one image alone sees (the others sharing theirs) takes its
+                          # principal point from the tracks too where they pin it to this 1-sigma (px) or better;
+                          # the photos cannot tell it from a turn of that image; 0 = never
 
 optim:
   steps: 3000             # optimisation steps (> 0)

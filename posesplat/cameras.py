@@ -261,6 +261,15 @@ class CameraParams(torch.nn.Module):
         free = self.intr_free.bool()[:, 0]
         self.log_focal_delta[free] = (lf / self.focal_unit)[free]
 
+    def set_principal_point(self, pp: torch.Tensor, which: torch.Tensor | None = None) -> None:
+        """Make the free cameras' refined (cx, cy) [C,2] (full resolution) equal ``pp``, only in the
+        rows where ``which`` ([C] bool) is true if given."""
+        d = (torch.as_tensor(pp, dtype=torch.float64) - self.intrinsics0[:, 2:]) / self.sizes / self.pp_unit
+        free = self.intr_free.bool()[:, 0]
+        if which is not None:
+            free = free & torch.as_tensor(which, dtype=torch.bool)
+        self.pp_delta[free] = d[free]
+
     def param_groups(self) -> list[dict]:
         """Optimiser groups ``{"name", "params"}`` of the learnable groups ("pose", "focal", "pp")."""
         groups = [("pose", self.pose_delta), ("focal", self.log_focal_delta), ("pp", self.pp_delta)]

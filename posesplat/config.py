@@ -197,6 +197,10 @@ class CamerasConfig:
     # When it moves the poses, the pose LM above is skipped: the adjustment would overwrite it
     final_ba: Literal["none", "poses", "poses+focal"] = "poses+focal"
     final_ba_splat_steps: int = 300  # splat-only steps after it, cameras held, so the splats fit them
+    # with poses+focal: a camera that one image alone sees (the others sharing theirs) takes its
+    # principal point from the tracks too where they pin it to this 1-sigma (full-resolution px) or
+    # better; the photos cannot tell it from a turn of that image. 0 = never
+    lone_pp_from_tracks: float = 1.0
 
     def _check(self, c: _Checker) -> None:
         for i, name in enumerate(self.fixed_images):
@@ -210,6 +214,7 @@ class CamerasConfig:
         c.at_least("warmup", 0)
         c.at_least("lone_camera_warmup", 0)
         c.at_least("final_ba_splat_steps", 0)
+        c.at_least("lone_pp_from_tracks", 0.0)
         c.between("intrinsics_momentum", 0.0, 0.9999)
         for name in ("lr_pose", "lr_focal", "lr_pp"):
             c.at_least(name, 0.0)

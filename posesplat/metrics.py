@@ -376,23 +376,29 @@ class IntrinsicsFit:
     covariance: np.ndarray  # (P, P) their covariance (pixels^2), residual variance from the fit
 
 
-def tracks_intrinsics(rec: pycolmap.Reconstruction, *, distortion: bool = False) -> tuple[pycolmap.Reconstruction, dict[int, IntrinsicsFit]]:
+def tracks_intrinsics(rec: pycolmap.Reconstruction, *, distortion: bool = False,
+                      constant_cameras=()) -> tuple[pycolmap.Reconstruction, dict[int, IntrinsicsFit]]:
     """A bundle adjustment of a copy of ``rec`` with poses, points, focal lengths and principal
     points free (and the distortion if asked), and per camera id the covariance of its fitted
     intrinsics (pycolmap's BA covariance, scaled by the residual variance sum(r^2) / (n - p)).
+    The intrinsics of ``constant_cameras`` (ids) are held and get no entry.
 
     The covariance is statistical only: it assumes the camera model is right and the keypoint
     errors independent, so it says how much the tracks could tell, not how wrong the model is.
     Raises RuntimeError where pycolmap cannot estimate it (a gauge left free)."""
     work = pycolmap.Reconstruction(rec)
-    adjuster = _adjuster(work, poses=True, focal=True, principal_point=True, distortion=distortion)
+    adjuster = _adjuster(work, poses=True, focal=True, principal_point=True, distortion=distortion,
+                         constant_cameras=constant_cameras)
     summary = adjuster.solve().ceres_summary
     variance = 2.0 * summary.final_cost / max(summary.num_residuals - summary.num_effective_parameters, 1)
     cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), work, adjuster)
     if cov is None:
         raise RuntimeError("pycolmap could not estimate the bundle adjustment's covariance")
     fits = {}
+    held = {int(c) for c in constant_cameras}
     for cid, cam in work.cameras.items():
+        if int(cid) in held:
+            continue
         free = sorted(list(cam.focal_length_idxs()) + list(cam.principal_point_idxs())
                       + (list(cam.extra_params_idxs()) if distortion else []))
         names = [n.strip() for n in cam.params_info.split(",")]

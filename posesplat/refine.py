@@ -26,7 +26,7 @@ from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_err
                       with_cameras)
 from .render import render, set_num_threads
 from .scene import Scene, image_pose, points3d
-from .tracks import adjust_to_tracks, focal_lengths, retriangulated
+from .tracks import adjust_to_tracks, focal_lengths, principal_points, principal_points_from_tracks, retriangulated
 
 
 class Interrupted(Exception):
@@ -592,8 +592,10 @@ class Refiner:
     def adjust_to_tracks(self, poses: bool = True, focal: bool = True) -> None:
         """The current cameras re-adjusted to the model's tracks (``posesplat.tracks.adjust_to_tracks``:
         points triangulated from these cameras, principal points and distortion held, fixed images
-        and cameras held), then moved by the similarity that maps their centres back onto the
-        current ones, so the splats' frame stays; records ``self.ba_report``."""
+        and cameras held; with ``focal``, a camera one image alone sees takes its principal point
+        from the tracks where they pin it, ``cameras.lone_pp_from_tracks``), then moved by the
+        similarity that maps their centres back onto the current ones, so the splats' frame stays;
+        records ``self.ba_report``."""
         cams = self.cams
         rec = with_cameras(self.scene.reconstruction, viewmats=cams.export_viewmats(),
                            intrinsics=cams.export_intrinsics())
@@ -607,10 +609,22 @@ class Refiner:
             return
         out = adjust_to_tracks(start, poses=poses, focal=focal, constant_images=fixed_images,
                                constant_cameras=fixed_cameras, triangulated=True)
+        lone = self._lone_pp_cameras() if focal else []
+        pinned = torch.zeros(cams.num_cameras, dtype=torch.bool)
+        if lone:
+            out, std = principal_points_from_tracks(out, lone, self.cfg.cameras.lone_pp_from_tracks, poses=poses,
+                                                    focal=focal, constant_images=fixed_images)
+            limit = self.cfg.cameras.lone_pp_from_tracks
+            pinned = torch.tensor([std.get(cid, math.inf) <= limit for cid in cams.camera_ids])
+            self.ba_report["lone_principal_points"] = {
+                str(cid): {"std_px": std[cid] if math.isfinite(std[cid]) else None, "from_tracks": std[cid] <= limit}
+                for cid in lone}
         V0 = cams.viewmats()
         V = torch.stack([torch.from_numpy(image_pose(out, iid)) for iid in cams.image_ids])
         f = focal_lengths(out, cams.camera_ids)
-        if not (bool(torch.isfinite(V).all()) and bool(torch.isfinite(f).all()) and bool((f > 0).all())):
+        pp = principal_points(out, cams.camera_ids)
+        if not (bool(torch.isfinite(V).all()) and bool(torch.isfinite(f).all()) and bool((f > 0).all())
+                and bool(torch.isfinite(pp).all())):
             self.ba_report.update(poses=False, focal=False, skipped="the adjustment gave non-finite cameras")
             return
         if not fixed_images:  # else those images hold the frame already
@@ -621,12 +635,27 @@ class Refiner:
             cams.set_viewmats(V)
         if focal:
             cams.set_focal(f)
+        if bool(pinned.any()):
+            cams.set_principal_point(pp, pinned)
         moved = rotation_angle_deg(cams.viewmats()[:, :3, :3] @ V0[:, :3, :3].transpose(1, 2))
+        pp_moved = torch.linalg.norm(cams.camera_intrinsics()[:, 2:] - K0[:, 2:], dim=1)
+        for k, cid in enumerate(cams.camera_ids):
+            if str(cid) in self.ba_report.get("lone_principal_points", {}):
+                self.ba_report["lone_principal_points"][str(cid)]["moved_px"] = float(pp_moved[k])
         self.ba_report.update({
             "reprojection_px": {"before": reprojection_errors(start)["mean"], "after": reprojection_errors(out)["mean"]},
             "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
             "focal_moved_pct": [float(v) for v in (100 * (cams.camera_intrinsics()[:, :2] / K0[:, :2] - 1)).abs().amax(1)],
         })
+
+    def _lone_pp_cameras(self) -> list[int]:
+        """Ids of the cameras one image alone sees whose principal point the final adjustment may
+        take from the tracks (``cameras.lone_pp_from_tracks``): refined and not held."""
+        c, cams = self.cfg.cameras, self.cams
+        if c.lone_pp_from_tracks <= 0 or not c.principal_point or not cams.pp_delta.requires_grad:
+            return []
+        return [cid for k, cid in enumerate(cams.camera_ids)
+                if bool(self.lone_cameras[k]) and bool(cams.intr_free[k, 0])]
 
     def fit_splats(self, steps: int) -> None:
         """``steps`` splat-only steps (cameras held) at the last step's schedule, images in the run's order."""

@@ -1,5 +1,6 @@
 """The model's feature tracks: points triangulated from given cameras, and the poses and focal
-lengths re-adjusted to the tracks with the principal point held.
+lengths re-adjusted to the tracks with the principal point held (but that of a camera one image
+alone sees, where the tracks pin it: :func:`principal_points_from_tracks`).
 
 A track is one 3D point's 2D keypoints in the images that saw it. Nothing here uses the model's 3D
 point positions: the points are triangulated from the cameras given (:func:`triangulate`), so the
@@ -8,13 +9,14 @@ only input drawn on is the keypoints, the SfM's measurements.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
 import torch
 
-from .metrics import bundle_adjust
+from .metrics import bundle_adjust, tracks_intrinsics
 from .scene import all_observations, image_pose, pinhole_intrinsics
 
 
@@ -108,6 +110,46 @@ def adjust_to_tracks(rec: pycolmap.Reconstruction, *, poses: bool = True, focal:
                          constant_images=constant_images, constant_cameras=constant_cameras)
 
 
+def principal_points_from_tracks(rec: pycolmap.Reconstruction, camera_ids, max_std_px: float, *, poses: bool = True,
+                                 focal: bool = True, constant_images=()) -> tuple[pycolmap.Reconstruction, dict[int, float]]:
+    """``rec`` re-adjusted on its tracks with the principal points of those ``camera_ids`` that the
+    tracks pin free as well: pinned where a bundle adjustment with all of ``camera_ids``' intrinsics
+    free (every other camera's held) gives cx and cy a 1-sigma deviation of at most ``max_std_px``
+    (full-resolution pixels; :func:`posesplat.metrics.tracks_intrinsics`). Meant for cameras that one
+    image alone sees, whose principal point the photos cannot tell from a turn of that image while
+    a few thousand well-spread tracks resect it. The adjustment frees the poses of the pinned
+    cameras' images (but those of ``constant_images``) if ``poses`` and their focal lengths if
+    ``focal``, and the points; every other pose and camera is held. Returns the adjusted copy (``rec`` itself where none is pinned)
+    and, per asked camera id, the larger of its two deviations (rounded to 1e-6 px; inf where pycolmap
+    gave none)."""
+    asked = [int(c) for c in camera_ids]
+    others = [int(c) for c in rec.cameras if int(c) not in set(asked)]
+    try:
+        _, fits = tracks_intrinsics(rec, constant_cameras=others)
+    except RuntimeError:  # no covariance (a degenerate adjustment): pin nothing
+        return rec, {cid: math.inf for cid in asked}
+    std = {}
+    for cid in asked:
+        f = fits[cid]
+        var = np.diag(f.covariance)[[f.names.index("cx"), f.names.index("cy")]]
+        # pycolmap's covariance differs in its last bits from call to call: rounded, so the choice does not
+        std[cid] = round(float(np.sqrt(var).max()), 6) if bool(np.isfinite(var).all()) else math.inf
+    pinned = {cid for cid in asked if std[cid] <= max_std_px}
+    if not pinned:
+        return rec, std
+    held = [int(c) for c in rec.cameras if int(c) not in pinned]
+    # the other images hold their poses: this resects the pinned cameras' images, it moves no other camera
+    others = {int(i) for i in constant_images} | {int(i) for i in rec.reg_image_ids()
+                                                   if int(rec.image(i).camera_id) not in pinned}
+    return bundle_adjust(rec, poses=poses, focal=focal, principal_point=True, constant_images=sorted(others),
+                         constant_cameras=held), std
+
+
 def focal_lengths(rec: pycolmap.Reconstruction, camera_ids) -> torch.Tensor:
     """[C,2] float64 (fx, fy) at full resolution of ``camera_ids``."""
     return torch.tensor([pinhole_intrinsics(rec.camera(cid))[:2] for cid in camera_ids], dtype=torch.float64)
+
+
+def principal_points(rec: pycolmap.Reconstruction, camera_ids) -> torch.Tensor:
+    """[C,2] float64 (cx, cy) at full resolution of ``camera_ids``."""
+    return torch.tensor([pinhole_intrinsics(rec.camera(cid))[2:] for cid in camera_ids], dtype=torch.float64)

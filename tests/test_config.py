@@ -62,7 +62,7 @@ def test_defaults():
     assert cfg.cameras.poses and cfg.cameras.focal and cfg.cameras.principal_point
     assert not cfg.cameras.tie_fx_fy and cfg.cameras.fixed_images == [] and cfg.cameras.fixed_cameras == []
     assert cfg.cameras.warmup == 50 and cfg.cameras.lr_decay == 0.1 and cfg.cameras.condition
-    assert cfg.cameras.lone_camera_warmup == 300
+    assert cfg.cameras.lone_camera_warmup == 300 and cfg.cameras.lone_pp_from_tracks == 1.0
     assert cfg.splats.restart_at == [300, 600, 900, 1200, 1500, 2000]
     assert cfg.optim.steps == 3000 and cfg.optim.coarse_to_fine == [2, 1]
     assert cfg.optim.l1_weight == 0.8 and cfg.optim.ssim_weight == 0.2
@@ -206,6 +206,7 @@ def test_missing_file_and_bad_yaml(tmp_path):
         ("cameras:\n  lr_decay: 2\n", "cameras.lr_decay"),
         ("cameras:\n  warmup: -1\n", "cameras.warmup"),
         ("cameras:\n  lone_camera_warmup: -2\n", "cameras.lone_camera_warmup"),
+        ("cameras:\n  lone_pp_from_tracks: -0.5\n", "cameras.lone_pp_from_tracks"),
         ("splats:\n  restart_at: [500, 500]\n", "splats.restart_at[1]"),
         ("splats:\n  restart_at: [0]\n", "splats.restart_at[0]"),
         ("cameras:\n  fixed_cameras: [0]\n", "cameras.fixed_cameras[0]"),

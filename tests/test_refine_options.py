@@ -291,6 +291,40 @@ def test_a_lone_camera_holds_again_after_a_splat_restart(tmp_path_factory):
     assert not torch.equal(r.cams.camera_intrinsics().detach()[lone], K0[lone]), "held past its warm-up"
 
 
+@pytest.mark.parametrize("limit", [100.0, 0.0])
+def test_the_final_ba_takes_a_lone_cameras_principal_point_from_the_tracks(tmp_path_factory, limit):
+    """The photos cannot tell a one-image camera's principal point from a turn of that image; the
+    final adjustment takes it from the tracks where they pin it (``cameras.lone_pp_from_tracks``
+    px), never the shared camera's; 0 turns that off."""
+    scene = _demo_with_lone_cameras(tmp_path_factory)
+    cfg = apply_overrides(load_config(None), [
+        "data.downscale=2", "optim.threads=1", "splats.densify_from=1000", "splats.densify_until=1000",
+        "optim.coarse_to_fine=[1]", "cameras.warmup=2", "cameras.lone_camera_warmup=2", "optim.steps=8",
+        "cameras.lm_iterations=0", "cameras.final_ba_splat_steps=0", "rerun.enabled=false",
+        f"cameras.lone_pp_from_tracks={limit}"])
+    r = Refiner(scene, cfg)
+    lone, shared = r.cams.camera_ids.index(2), r.cams.camera_ids.index(1)
+    seen, adjust = [], r.adjust_to_tracks
+
+    def watched(**kw):
+        seen.append(r.cams.camera_intrinsics().detach().clone())
+        adjust(**kw)
+        seen.append(r.cams.camera_intrinsics().detach().clone())
+
+    r.adjust_to_tracks = watched
+    ba = r.run().report["final_ba"]
+    (K0, K1) = seen
+    assert torch.equal(K0[shared, 2:], K1[shared, 2:]), "the shared camera's principal point moved"
+    if limit == 0:
+        assert "lone_principal_points" not in ba
+        assert torch.equal(K0[lone, 2:], K1[lone, 2:])
+        return
+    got = ba["lone_principal_points"]["2"]
+    assert got["from_tracks"] and 0 < got["std_px"] < limit
+    assert got["moved_px"] == pytest.approx(float((K1[lone, 2:] - K0[lone, 2:]).norm()), abs=1e-9)
+    assert got["moved_px"] > 1e-3, "the lone camera's principal point did not move"
+
+
 def test_no_restarts_nor_final_ba_where_most_images_have_a_camera_of_their_own(tmp_path_factory):
     cfg = apply_overrides(load_config(None), ["data.downscale=2", "splats.restart_at=[6]", "optim.steps=12", "cameras.warmup=2"])
     half = Refiner(_demo_with_lone_cameras(tmp_path_factory, count=8), cfg)  # 8 of 16

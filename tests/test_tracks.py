@@ -10,8 +10,10 @@ import torch
 
 from posesplat.demo import make_demo
 from posesplat.metrics import perturb, pose_errors, reprojection_errors, with_cameras
-from posesplat.scene import load_model, pinhole_intrinsics
-from posesplat.tracks import Tracks, adjust_to_tracks, retriangulated, triangulate
+from benchmark_scripts import load_benchmark
+from posesplat.scene import load_model, pinhole_intrinsics, set_pinhole_intrinsics
+from posesplat.tracks import (Tracks, adjust_to_tracks, principal_points, principal_points_from_tracks, retriangulated,
+                              triangulate)
 from scenes import look_at
 
 
@@ -133,3 +135,34 @@ def test_constant_images_and_cameras_hold(demo):
         assert np.array_equal(out.camera(cid).params, noisy.camera(cid).params)
     other = sorted(noisy.reg_image_ids())[1]
     assert not np.array_equal(out.image(other).cam_from_world().matrix(), noisy.image(other).cam_from_world().matrix())
+
+
+def test_the_tracks_give_back_a_lone_cameras_principal_point_where_they_pin_it(demo):
+    """Three images of the demo's true model on cameras of their own, their principal points put
+    (5, -4) px off: the tracks resect them back to within about a pixel; a camera whose deviation
+    is over the limit, and every other camera, keep theirs."""
+    truth, _ = load_model(demo / "reference" / "0")
+    names = sorted(truth.image(i).name for i in truth.reg_image_ids())
+    split, ids = load_benchmark("lone_cameras").split_cameras(truth, [names[0], names[5], names[10]])
+    lone = list(ids.values())
+    noisy = pycolmap.Reconstruction(split)
+    for cid in lone:
+        fx, fy, cx, cy = pinhole_intrinsics(noisy.cameras[cid])
+        set_pinhole_intrinsics(noisy.cameras[cid], fx, fy, cx + 5, cy - 4)
+    true_pp = principal_points(split, lone)
+    out, std = principal_points_from_tracks(noisy, lone, 100.0)
+    assert sorted(std) == lone and all(0 < v < 2 for v in std.values())
+    err = (principal_points(out, lone) - true_pp).norm(dim=1)
+    assert bool((err < 1.5).all()), err
+    shared = [c for c in noisy.cameras if c not in lone]
+    for cid in shared:
+        assert np.array_equal(out.camera(cid).params, noisy.camera(cid).params)
+    # a limit between the deviations frees only the cameras under it
+    limit = float(np.median(list(std.values())))
+    part, std2 = principal_points_from_tracks(noisy, lone, limit)
+    assert std2 == std
+    for cid in lone:
+        moved = not np.array_equal(part.camera(cid).params, noisy.camera(cid).params)
+        assert moved == (std[cid] <= limit), cid
+    none, _ = principal_points_from_tracks(noisy, lone, 0.0)
+    assert none is noisy
