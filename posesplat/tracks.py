@@ -118,10 +118,10 @@ def principal_points_from_tracks(rec: pycolmap.Reconstruction, camera_ids, max_s
     (full-resolution pixels; :func:`posesplat.metrics.tracks_intrinsics`). Meant for cameras that one
     image alone sees, whose principal point the photos cannot tell from a turn of that image while
     a few thousand well-spread tracks resect it. The adjustment frees the poses of the pinned
-    cameras' images (but those of ``constant_images``) if ``poses`` and their focal lengths if
-    ``focal``, and the points; every other pose and camera is held. Returns the adjusted copy (``rec`` itself where none is pinned)
-    and, per asked camera id, the larger of its two deviations (rounded to 1e-6 px; inf where pycolmap
-    gave none)."""
+    cameras' images (but those of ``constant_images``) if ``poses``, their focal lengths if
+    ``focal``, and the points; every other pose and camera is held. Returns the adjusted copy
+    (``rec`` itself where none is pinned) and, per asked camera id, the larger of its two deviations
+    (rounded to 1e-6 px; inf where pycolmap gave none)."""
     asked = [int(c) for c in camera_ids]
     others = [int(c) for c in rec.cameras if int(c) not in set(asked)]
     try:
@@ -139,9 +139,9 @@ def principal_points_from_tracks(rec: pycolmap.Reconstruction, camera_ids, max_s
         return rec, std
     held = [int(c) for c in rec.cameras if int(c) not in pinned]
     # the other images hold their poses: this resects the pinned cameras' images, it moves no other camera
-    others = {int(i) for i in constant_images} | {int(i) for i in rec.reg_image_ids()
-                                                   if int(rec.image(i).camera_id) not in pinned}
-    return bundle_adjust(rec, poses=poses, focal=focal, principal_point=True, constant_images=sorted(others),
+    held_images = {int(i) for i in constant_images} | {int(i) for i in rec.reg_image_ids()
+                                                        if int(rec.image(i).camera_id) not in pinned}
+    return bundle_adjust(rec, poses=poses, focal=focal, principal_point=True, constant_images=sorted(held_images),
                          constant_cameras=held), std
 
 
