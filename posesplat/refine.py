@@ -609,16 +609,11 @@ class Refiner:
             return
         out = adjust_to_tracks(start, poses=poses, focal=focal, constant_images=fixed_images,
                                constant_cameras=fixed_cameras, triangulated=True)
-        lone = self._lone_pp_cameras() if focal else []
-        pinned = torch.zeros(cams.num_cameras, dtype=torch.bool)
+        lone, limit, std = (self._lone_pp_cameras() if focal else []), self.cfg.cameras.lone_pp_from_tracks, {}
         if lone:
-            out, std = principal_points_from_tracks(out, lone, self.cfg.cameras.lone_pp_from_tracks, poses=poses,
-                                                    focal=focal, constant_images=fixed_images)
-            limit = self.cfg.cameras.lone_pp_from_tracks
-            pinned = torch.tensor([std.get(cid, math.inf) <= limit for cid in cams.camera_ids])
-            self.ba_report["lone_principal_points"] = {
-                str(cid): {"std_px": std[cid] if math.isfinite(std[cid]) else None, "from_tracks": std[cid] <= limit}
-                for cid in lone}
+            out, std = principal_points_from_tracks(out, lone, limit, poses=poses, focal=focal,
+                                                    constant_images=fixed_images)
+        pinned = torch.tensor([std.get(cid, math.inf) <= limit for cid in cams.camera_ids])
         V0 = cams.viewmats()
         V = torch.stack([torch.from_numpy(image_pose(out, iid)) for iid in cams.image_ids])
         f = focal_lengths(out, cams.camera_ids)
@@ -638,10 +633,11 @@ class Refiner:
         if bool(pinned.any()):
             cams.set_principal_point(pp, pinned)
         moved = rotation_angle_deg(cams.viewmats()[:, :3, :3] @ V0[:, :3, :3].transpose(1, 2))
-        pp_moved = torch.linalg.norm(cams.camera_intrinsics()[:, 2:] - K0[:, 2:], dim=1)
-        for k, cid in enumerate(cams.camera_ids):
-            if str(cid) in self.ba_report.get("lone_principal_points", {}):
-                self.ba_report["lone_principal_points"][str(cid)]["moved_px"] = float(pp_moved[k])
+        if lone:
+            pp_moved = torch.linalg.norm(cams.camera_intrinsics()[:, 2:] - K0[:, 2:], dim=1)
+            self.ba_report["lone_principal_points"] = {
+                str(cid): {"std_px": std[cid] if math.isfinite(std[cid]) else None, "from_tracks": std[cid] <= limit,
+                           "moved_px": float(pp_moved[cams.camera_ids.index(cid)])} for cid in lone}
         self.ba_report.update({
             "reprojection_px": {"before": reprojection_errors(start)["mean"], "after": reprojection_errors(out)["mean"]},
             "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from colmap_text import edit_data_line
+from benchmark_scripts import load_benchmark
 from posesplat.config import apply_overrides, load_config
 from posesplat.demo import make_demo
 from posesplat.refine import Refiner
@@ -230,20 +230,16 @@ def test_final_ba_off_or_poses_only(tmp_path_factory):
 
 
 def _demo_with_lone_cameras(tmp_path_factory, count: int = 1):
-    """The demo model (text) with its first ``count`` images moved onto cameras of their own (ids 2, 3, ...)."""
+    """The demo model with its first ``count`` images moved onto cameras of their own (ids 2, 3, ...)."""
     import pycolmap
 
     demo = _demo_dir(tmp_path_factory)
+    rec = pycolmap.Reconstruction(str(demo / "sparse" / "0"))
+    first = [rec.image(i).name for i in sorted(rec.reg_image_ids())[:count]]
+    split, _ = load_benchmark("lone_cameras").split_cameras(rec, first)
     out = tmp_path_factory.mktemp("lone") / "sparse"
     out.mkdir()
-    pycolmap.Reconstruction(str(demo / "sparse" / "0")).write_text(str(out))
-    for name in ("rigs.txt", "frames.txt"):  # pycolmap makes one rig per camera when they are absent
-        (out / name).unlink(missing_ok=True)
-    cams = (out / "cameras.txt").read_text().splitlines()
-    extra = [f"{k + 2}" + cams[-1][1:] for k in range(count)]
-    (out / "cameras.txt").write_text("\n".join(cams + extra) + "\n")
-    for k in range(count):  # an image's line: IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME
-        edit_data_line(out / "images.txt", 2 * k, lambda t, k=k: t[:8] + [str(k + 2)] + t[9:])
+    split.write(str(out))
     return Scene.load(out, demo / "images", downscale=2)
 
 
