@@ -229,6 +229,20 @@ def test_final_ba_off_or_poses_only(tmp_path_factory):
     assert torch.equal(seen[0], r.cams.camera_intrinsics().detach()), "poses only, but an intrinsic moved"
 
 
+def _watch_adjust(r, snapshot) -> list:
+    """Wrap ``r.adjust_to_tracks`` so that ``snapshot()`` is taken just before and just after it;
+    returns the list the snapshots go into."""
+    seen, adjust = [], r.adjust_to_tracks
+
+    def watched(**kw):
+        seen.append(snapshot())
+        adjust(**kw)
+        seen.append(snapshot())
+
+    r.adjust_to_tracks = watched
+    return seen
+
+
 def _demo_with_lone_cameras(tmp_path_factory, count: int = 1):
     """The demo model with its first ``count`` images moved onto cameras of their own (ids 2, 3, ...)."""
     import pycolmap
@@ -300,14 +314,7 @@ def test_the_final_ba_takes_a_lone_cameras_principal_point_from_the_tracks(tmp_p
         f"cameras.lone_pp_from_tracks={limit}"])
     r = Refiner(scene, cfg)
     lone, shared = r.cams.camera_ids.index(2), r.cams.camera_ids.index(1)
-    seen, adjust = [], r.adjust_to_tracks
-
-    def watched(**kw):
-        seen.append(r.cams.camera_intrinsics().detach().clone())
-        adjust(**kw)
-        seen.append(r.cams.camera_intrinsics().detach().clone())
-
-    r.adjust_to_tracks = watched
+    seen = _watch_adjust(r, lambda: r.cams.camera_intrinsics().detach().clone())
     ba = r.run().report["final_ba"]
     (K0, K1) = seen
     assert torch.equal(K0[shared, 2:], K1[shared, 2:]), "the shared camera's principal point moved"
@@ -378,14 +385,7 @@ def test_final_ba_without_tracks_leaves_the_cameras_and_says_so(tmp_path_factory
     monkeypatch.setattr(refine_module, "retriangulated", lambda rec: pycolmap.Reconstruction())
     fits = []
     monkeypatch.setattr(r, "fit_splats", lambda steps: fits.append(steps))
-    seen, adjust = [], r.adjust_to_tracks
-
-    def watched(**kw):
-        seen.append(r.cams.viewmats().detach().clone())
-        adjust(**kw)
-        seen.append(r.cams.viewmats().detach().clone())
-
-    r.adjust_to_tracks = watched
+    seen = _watch_adjust(r, lambda: r.cams.viewmats().detach().clone())
     ba = r.run().report["final_ba"]
     assert ba["skipped"] == "no tracks" and not ba["poses"] and fits == []
     assert torch.equal(seen[0], seen[1])
