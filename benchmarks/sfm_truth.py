@@ -1,0 +1,214 @@
+#!/usr/bin/env python3
+"""Camera recovery against exactly known cameras, from pycolmap's own SfM of rendered photos.
+
+The user's path, end to end: photos of a scene whose cameras are known exactly
+(:mod:`posesplat.truth`: splats trained on real photos or a real point cloud, one shared camera
+with fx = fy and the principal point 5-15 px off the centre, rendered at 2x, area-downsampled,
+saved as JPEG) go through pycolmap's SfM with its defaults (SIMPLE_RADIAL and PINHOLE variants).
+In the same run, each of these is scored against the truth (``refine-cameras eval``'s errors):
+
+- ``colmap``: COLMAP's cameras, the input;
+- ``ba``: one ``pycolmap.bundle_adjustment`` of that model with focal length, principal point and
+  extra (distortion) parameters free: the strongest simple baseline;
+- ``posesplat``: ``refine-cameras`` with the default config;
+- ``posesplat_no_final_ba``: the same with ``cameras.final_ba=none``.
+
+The scene (splats, photos, SfM) is built once into ``--cache`` (default
+``~/.cache/posesplat/sfm_truth``; never inside the repository: the fox splats derive from the fox
+photos, whose licence forbids redistribution). Prints one JSON object; ``--md`` also writes a
+markdown table.
+
+usage: python benchmarks/sfm_truth.py --scene fox [--variants SIMPLE_RADIAL PINHOLE]
+           [--methods colmap ba posesplat posesplat_no_final_ba] [--parallel 2] [--set key=value ...]
+           [--json out.json] [--md out.md]
+e.g.   python benchmarks/sfm_truth.py --scene garden --json benchmarks/results/sfm_truth-garden.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the checkout this script lies in, not another installed copy
+
+import pycolmap  # noqa: E402
+
+from posesplat.environment import describe  # noqa: E402
+from posesplat.metrics import bundle_adjust, pose_errors  # noqa: E402
+from posesplat.truth import fox_scene, garden_scene, run_sfm, tiny_scene, truth_model, write_photos  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data"
+METRICS = ("rotation_deg", "translation_rel", "focal_pct", "pp_px")
+METHODS = ("colmap", "ba", "posesplat", "posesplat_no_final_ba")
+# fox: the splats come from refine-cameras itself with the cameras held (COLMAP's are the truth's)
+FOX_TRAIN = ["--set", "cameras.poses=false", "--set", "cameras.focal=false", "--set", "cameras.principal_point=false",
+             "--set", "cameras.final_ba=none", "--set", "splats.restart_at=[]", "--set", "optim.steps=2500",
+             "--set", "cameras.lm_iterations=0"]
+# the tiny scene's runs: few steps (plumbing, not accuracy)
+TINY_SETS = ["data.downscale=1", "optim.steps=60", "cameras.warmup=10", "splats.restart_at=[]",
+             "splats.densify_from=20", "splats.densify_until=40", "splats.densify_every=20",
+             "cameras.final_ba_splat_steps=10", "splats.sh_degree=0", "run.checkpoint_every=0"]
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "posesplat.cli", *args]
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    with open(log, "w") as f:
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=_env(), cwd=ROOT).returncode
+    if rc != 0:
+        tail = log.read_text().strip().splitlines()[-1:] or ["(no output)"]
+        raise RuntimeError(f"{' '.join(cmd[2:5])}... exited {rc}: {tail[0]}")
+
+
+def build_scene(name: str, cache: Path):
+    """The scene ``name`` (fox, garden, tiny), its photos in ``cache/name/images`` and its truth
+    model in ``cache/name/truth`` (both built once)."""
+    folder = cache / name
+    folder.mkdir(parents=True, exist_ok=True)
+    if name == "fox":
+        ply = folder / "splats-trained" / "splats.ply"
+        if not ply.exists():
+            _run(_cli(str(DATA / "fox" / "sparse" / "0"), "--images", str(DATA / "fox" / "images"),
+                      "--out", str(folder / "splats-trained"), *FOX_TRAIN, "--no-rerun", "--quiet"),
+                 folder / "train.log")
+        scene = fox_scene(ply, DATA / "fox" / "sparse" / "0")
+    elif name == "garden":
+        scene = garden_scene(DATA / "garden" / "test_garden.npz")
+    elif name == "tiny":
+        scene = tiny_scene()
+    else:
+        raise SystemExit(f"sfm_truth: unknown scene {name!r} (fox, garden, tiny)")
+    if not (folder / "images").is_dir():
+        write_photos(scene, folder / "images")
+    truth = folder / "truth"
+    if not (truth / "images.txt").exists():
+        truth.mkdir(exist_ok=True)
+        truth_model(scene).write_text(str(truth))
+    return scene, folder
+
+
+def sfm_model(folder: Path, variant: str) -> Path:
+    """pycolmap's SfM of the scene's photos with a ``variant`` camera (built once)."""
+    model = folder / f"sfm-{variant}" / "sparse-input"
+    if not (model / "cameras.bin").exists():
+        rec = run_sfm(folder / "images", folder / f"sfm-{variant}" / "work", camera_model=variant)
+        model.mkdir(parents=True, exist_ok=True)
+        rec.write_binary(str(model))
+    return model
+
+
+def _scores(pred: pycolmap.Reconstruction, truth: pycolmap.Reconstruction) -> dict:
+    e = pose_errors(pred, truth)
+    out = {k: e[k]["median"] for k in METRICS}
+    out["images"] = e["num_images"]
+    out["alignment_residual_rel"] = e.get("alignment", {}).get("residual_rel")
+    return out
+
+
+def _posesplat(model: Path, images: Path, out: Path, sets: list[str], threads: int) -> dict:
+    if not (out / "report.json").exists():
+        args = [str(model), "--images", str(images), "--out", str(out), "--no-rerun", "--quiet",
+                "--set", f"optim.threads={threads}"]
+        for s in sets:
+            args += ["--set", s]
+        t0 = time.perf_counter()
+        _run(_cli(*args), out.with_suffix(".log"))
+        wall = time.perf_counter() - t0
+    else:
+        wall = None
+    report = json.loads((out / "report.json").read_text())
+    return {"model": out / "sparse" / "0", "wall_s": wall, "time_s": report["time_s"]["total"],
+            "peak_memory_mb": report["peak_memory_mb"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", default="fox", choices=("fox", "garden", "tiny"))
+    ap.add_argument("--cache", type=Path, default=Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+                    / "posesplat" / "sfm_truth")
+    ap.add_argument("--variants", nargs="+", default=["SIMPLE_RADIAL", "PINHOLE"])
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--set", action="append", default=[], dest="sets", metavar="KEY=VALUE",
+                    help="config overrides for the posesplat runs (both)")
+    ap.add_argument("--label", default="", help="a name for the runs' folders, so other --set runs do not reuse them")
+    ap.add_argument("--threads", type=int, default=1, help="kernel threads of each posesplat run")
+    ap.add_argument("--parallel", type=int, default=2, help="posesplat runs side by side")
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--md", type=Path)
+    a = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    scene, folder = build_scene(a.scene, a.cache)
+    truth = pycolmap.Reconstruction(str(folder / "truth"))
+    sets = (TINY_SETS if a.scene == "tiny" else []) + a.sets
+    label = a.label or "default"
+    results: dict[str, dict] = {}
+    jobs = []
+    for variant in a.variants:
+        model = sfm_model(folder, variant)
+        rec = pycolmap.Reconstruction(str(model))
+        cam = next(iter(rec.cameras.values()))
+        row = results[variant] = {"registered": rec.num_reg_images(), "of": len(scene.poses),
+                                  "points": len(rec.points3D), "colmap_camera": [float(v) for v in cam.params]}
+        if "colmap" in a.methods:
+            row["colmap"] = _scores(rec, truth)
+        if "ba" in a.methods:
+            t0 = time.perf_counter()
+            ba = bundle_adjust(rec, poses=True, focal=True, principal_point=True, distortion=True)
+            row["ba"] = dict(_scores(ba, truth), time_s=time.perf_counter() - t0)
+        for method, extra in (("posesplat", []), ("posesplat_no_final_ba", ["cameras.final_ba=none"])):
+            if method in a.methods:
+                out = folder / f"sfm-{variant}" / f"{method}-{label}"
+                jobs.append((variant, method, model, out, sets + extra))
+    with ThreadPoolExecutor(max(1, a.parallel)) as pool:
+        futures = [(v, m, pool.submit(_posesplat, model, folder / "images", out, s, a.threads))
+                   for v, m, model, out, s in jobs]
+        for variant, method, fut in futures:
+            run = fut.result()
+            rec = pycolmap.Reconstruction(str(run.pop("model")))
+            results[variant][method] = dict(_scores(rec, truth), **run)
+    doc = {"benchmark": "sfm_truth", "scene": a.scene, "views": len(scene.poses),
+           "size": [scene.width, scene.height], "true_camera": list(scene.K), "sets": sets, "label": label,
+           "results": results, "environment": describe(a.threads), "total_s": time.perf_counter() - t_start}
+    text = json.dumps(doc, indent=2)
+    print(text)
+    if a.json:
+        a.json.write_text(text + "\n")
+    if a.md:
+        a.md.write_text(markdown(doc) + "\n")
+    return 0
+
+
+def markdown(doc: dict) -> str:
+    """One table per variant: the medians of every method against the truth."""
+    lines = [f"sfm_truth, scene {doc['scene']}: {doc['views']} views at {doc['size'][0]}x{doc['size'][1]}, "
+             f"true camera {tuple(round(v, 2) for v in doc['true_camera'])}"]
+    for variant, row in doc["results"].items():
+        lines += ["", f"{variant}: {row['registered']}/{row['of']} registered, {row['points']} points",
+                  "", "| cameras | rotation (deg) | translation | focal (%) | pp (px) | time (s) |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for m in METHODS:
+            if m in row:
+                r = row[m]
+                t = r.get("time_s")
+                lines.append(f"| {m} | {r['rotation_deg']:.4g} | {r['translation_rel']:.4g} | {r['focal_pct']:.4g} | "
+                             f"{r['pp_px']:.4g} | {'' if t is None else f'{t:.0f}'} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
