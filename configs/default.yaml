@@ -31,6 +31,8 @@ splats:
                           # principal point comes back about 1 px per restart (fox, six perturbations: mean
                           # 1.9 px off with these six, 2.5 with four at 500-2000; docs/accuracy.md); [] = never;
                           # steps past the end are ignored; none where most images have a camera of their own
+  restart_points: model   # what a restart seeds from: model (points3D, or the initial adjustment's) |
+                          # retriangulated (the tracks triangulated afresh from the current cameras)
   lr_scales: 5.0e-3
   lr_quats: 1.0e-3
   lr_opacity: 5.0e-2
@@ -42,6 +44,11 @@ cameras:
   focal: true             # refine each camera's fx, fy
   principal_point: true   # refine each camera's cx, cy
   tie_fx_fy: false        # one focal length per camera (fx = fy moved together)
+  initial_ba: all         # first, one bundle adjustment on the model's tracks with poses, points, focal lengths,
+                          # principal points and distortion free (the groups above allow; a camera one image alone
+                          # sees keeps its intrinsics): SfM holds the principal point at the centre and guesses the
+                          # distortion; the photos then undistort with its distortion, the splats seed from its
+                          # points. none | all (not where most images have a camera of their own)
   fixed_images: []        # image names held fixed (e.g. [0001.jpg]); gauge anchors
   fixed_cameras: []       # COLMAP camera ids whose intrinsics are held fixed
   warmup: 50              # splat-only steps before the cameras move; a longer one lets the splats fit
@@ -61,7 +68,8 @@ cameras:
                           # (skipped when final_ba moves the poses: it would overwrite them)
   final_ba: poses+focal   # then the poses (and focal lengths) re-adjusted to the model's own feature tracks:
                           # a bundle adjustment, points triangulated from the cameras (never points3D), the
-                          # principal points held where the photometric fit put them; none | poses | poses+focal;
+                          # principal points held where the photometric fit put them; none | poses | poses+focal |
+                          # all (the shared cameras' principal points free too);
                           # not where most images have a camera of their own (their intrinsics are too loose)
   final_ba_splat_steps: 300  # splat-only steps after it, cameras held, so the splats fit the adjusted cameras
                           # (fox: 23.5 dB; 600 steps 23.7, 1200 23.9, each 300 about a minute on 2 cores)

@@ -446,6 +446,11 @@ def main_eval(argv: Sequence[str]) -> int:
         return 2
     md = errors_markdown(err)
     print(md)
+    al = err["alignment"]
+    if al["poor"]:
+        print(f"refine-cameras eval: warning: one similarity leaves the camera centres {al['residual_rel']:.3g} x the "
+              f"scene size apart (rms; largest {al['residual_max_rel']:.3g}): the models differ by more than a "
+              "similarity (a folded or broken reconstruction?), so these errors measure the alignment", file=sys.stderr)
     if a.json:
         _write_json(Path(a.json), err)
     if a.md:
@@ -468,6 +473,8 @@ def errors_markdown(err: dict) -> str:
                 f"{c['rotation_deg_without_common']['median']:.4g} | {c['rotation_deg_without_common']['max']:.4g} |")
     dx, dy = err["pp_offset_px"]
     rows.append(f"| principal point offset, median (px) | | ({dx:.3g}, {dy:.3g}) | |")
+    al = err["alignment"]
+    rows.append(f"| alignment residual, rms (x scene size) | | {al['residual_rel']:.3g} | {al['residual_max_rel']:.3g} |")
     rows.append(f"\nimages: {err['num_images']}, under 0.1 deg: {100 * r['frac_below_0.1deg']:.0f}%, "
                 f"under 1 deg: {100 * r['frac_below_1deg']:.0f}%; the turn all cameras share in their own "
                 f"frames: {math.hypot(*c['deg'][:2]):.3g} deg of tilt/pan, which makes up for a principal point "

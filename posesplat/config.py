@@ -130,6 +130,9 @@ class SplatsConfig:
     # splats grown on the input's camera errors lock part of them in; fresh ones let the cameras go on
     # (steps at or after optim.steps are ignored, as densify_until past the end is)
     restart_at: list[int] = field(default_factory=lambda: [300, 600, 900, 1200, 1500, 2000])
+    # what a restart seeds from: the model's points, or its tracks triangulated afresh from the
+    # current cameras (so the splats stop re-learning the geometry of the input's camera errors)
+    restart_points: Literal["model", "retriangulated"] = "model"
     lr_scales: float = 5e-3
     lr_quats: float = 1e-3
     lr_opacity: float = 5e-2
@@ -170,6 +173,12 @@ class CamerasConfig:
     focal: bool = True
     principal_point: bool = True
     tie_fx_fy: bool = False
+    # before the photometric fit: one bundle adjustment on the model's tracks with the poses, the
+    # points, the focal lengths, the principal points and the distortion free (as `poses`, `focal`,
+    # `principal_point` allow; a camera one image alone sees keeps its intrinsics), moved back onto
+    # the input's camera centres; the photos undistort with its distortion and the splats start
+    # from its points. Not where most images have a camera of their own. none | all
+    initial_ba: Literal["none", "all"] = "all"
     fixed_images: list[str] = field(default_factory=list)  # image names held fixed
     fixed_cameras: list[int] = field(default_factory=list)  # COLMAP camera ids held fixed
     warmup: int = 50  # splat-only steps before the cameras move (longer: the splats absorb the camera errors)
@@ -195,7 +204,7 @@ class CamerasConfig:
     # bundle adjustment with the points triangulated from the cameras and the principal points
     # held where the photometric fit put them (the tracks hardly pin those); none | poses | poses+focal.
     # When it moves the poses, the pose LM above is skipped: the adjustment would overwrite it
-    final_ba: Literal["none", "poses", "poses+focal"] = "poses+focal"
+    final_ba: Literal["none", "poses", "poses+focal", "all"] = "poses+focal"
     final_ba_splat_steps: int = 300  # splat-only steps after it, cameras held, so the splats fit them
     # with poses+focal: a camera that one image alone sees (the others sharing theirs) takes its
     # principal point from the tracks too where they pin it to this 1-sigma (full-resolution px) or

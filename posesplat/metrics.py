@@ -118,6 +118,11 @@ def camera_centers(rec: pycolmap.Reconstruction, image_ids=None) -> np.ndarray:
     return np.array([rec.image(i).projection_center() for i in ids], dtype=np.float64).reshape(-1, 3)
 
 
+# an alignment whose rms residual exceeds this share of the scene size is reported as poor: good
+# models leave ~0.001-0.02, a model folded or broken in two 0.3 and more
+POOR_ALIGNMENT = 0.1
+
+
 def _stats(values, thresholds: Mapping[str, float] | None = None) -> dict:
     v = np.asarray(values, dtype=np.float64)
     out = {"mean": float(v.mean()), "median": float(np.median(v)), "max": float(v.max())}
@@ -134,7 +139,9 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
     model only), ``per_image`` (name -> rotation_deg, translation_rel, focal_pct, pp_px,
     pp_offset_px), and aggregates ``rotation_deg`` (mean, median, max, frac_below_0.1deg,
     frac_below_1deg), ``translation_rel``, ``focal_pct``, ``pp_px`` (mean, median, max) and
-    ``pp_offset_px`` (the per-axis median of pred's cx, cy minus ref's, full-resolution pixels).
+    ``pp_offset_px`` (the per-axis median of pred's cx, cy minus ref's, full-resolution pixels),
+    and ``alignment``: the rms and largest distance (x scene size) between the aligned and the
+    reference centres, ``poor`` where the rms exceeds :data:`POOR_ALIGNMENT`.
     """
     pred_by_name = {pred.image(i).name: i for i in pred.reg_image_ids()}
     ref_by_name = {ref.image(i).name: i for i in ref.reg_image_ids()}
@@ -172,10 +179,15 @@ def pose_errors(pred: pycolmap.Reconstruction, ref: pycolmap.Reconstruction) -> 
         trans.append(t_err)
         foc.append(f_err)
         pp.append(p_err)
+    resid = np.linalg.norm(aligned - cr, axis=1) / size
     return {
         "num_images": len(names),
         "scene_size": size,
         "sim3": sim.todict(),
+        # how well one similarity maps the centres: large where a model is folded or broken, and
+        # then every error below measures the alignment, not the cameras
+        "alignment": {"residual_rel": float(np.sqrt(np.mean(resid ** 2))), "residual_max_rel": float(resid.max()),
+                      "poor": bool(np.sqrt(np.mean(resid ** 2)) > POOR_ALIGNMENT)},
         "unmatched": sorted(set(pred_by_name) ^ set(ref_by_name)),
         "rotation_deg": _stats(rot, {"frac_below_0.1deg": 0.1, "frac_below_1deg": 1.0}),
         "translation_rel": _stats(trans),

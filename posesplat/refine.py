@@ -25,8 +25,9 @@ from .lm import levenberg_marquardt
 from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale, umeyama,
                       with_cameras)
 from .render import render, set_num_threads
-from .scene import Scene, image_pose, points3d
-from .tracks import adjust_to_tracks, focal_lengths, principal_points, principal_points_from_tracks, retriangulated
+from .scene import Scene, image_pose, pinhole_intrinsics, points3d
+from .tracks import (adjust_everything, adjust_to_tracks, focal_lengths, lone_camera_ids, principal_points,
+                     principal_points_from_tracks, retriangulated)
 
 
 class Interrupted(Exception):
@@ -127,6 +128,7 @@ class Refiner:
         threads = cfg.optim.threads or os.cpu_count() or 1
         set_num_threads(threads)
         torch.set_num_threads(1)  # torch's ops here are small; its threads would only compete
+        self.initial_ba_report = self._initial_adjustment()
         xyz, rgb = points3d(scene)
         self.seed_points = (xyz, rgb)  # [P,3] each: what the splats start from (and restart from)
         self.splats = self._seed_splats()
@@ -207,6 +209,50 @@ class Refiner:
         self.ba_report: Optional[dict] = None  # what cameras.final_ba did (adjust_to_tracks)
         self.ba_s = self.ba_splats_s = 0.0  # seconds in it and in the splat-only steps after it
 
+    def _initial_adjustment(self) -> Optional[dict]:
+        """``cameras.initial_ba``: the scene adopts its model bundle-adjusted with every intrinsic
+        free (:func:`posesplat.tracks.adjust_everything`); returns what it did (None: not asked)."""
+        c, scene = self.cfg.cameras, self.scene
+        if c.initial_ba == "none" or not c.any_refined:
+            return None
+        t0 = time.perf_counter()
+        rec = scene.reconstruction
+        lone = lone_camera_ids(rec)
+        lone_images = sum(1 for iid in rec.reg_image_ids() if int(rec.image(iid).camera_id) in set(lone))
+        if lone_images > 0.5 * rec.num_reg_images():
+            return {"mode": c.initial_ba, "skipped": "most images have a camera of their own"}
+        if len(rec.points3D) == 0:
+            return {"mode": c.initial_ba, "skipped": "no points"}
+        names = {im.name: im.image_id for im in scene.images}
+        fixed_images = [names[n] for n in c.fixed_images if n in names]
+        fixed_cameras = sorted(set(lone) | {int(cid) for cid in c.fixed_cameras})
+        out = adjust_everything(rec, poses=c.poses, focal=c.focal, principal_point=c.principal_point,
+                                constant_images=fixed_images, constant_cameras=fixed_cameras)
+        ok = all(np.isfinite(image_pose(out, iid)).all() for iid in out.reg_image_ids()) and \
+            all(np.isfinite(out.camera(cid).params).all() for cid in out.cameras)
+        if not ok:
+            return {"mode": c.initial_ba, "skipped": "the adjustment gave non-finite cameras"}
+        V0 = scene.viewmats()
+        before = {cid: [float(v) for v in rec.camera(cid).params] for cid in sorted(rec.cameras)}
+        scene.adopt(out)
+        moved = rotation_angle_deg(scene.viewmats()[:, :3, :3] @ V0[:, :3, :3].transpose(1, 2))
+        return {"mode": c.initial_ba, "held_cameras": fixed_cameras,
+                "reprojection_px": {"before": reprojection_errors(rec)["mean"], "after": reprojection_errors(out)["mean"]},
+                "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
+                "cameras": {str(cid): {"before": before[cid], "after": [float(v) for v in out.camera(cid).params]}
+                            for cid in sorted(out.cameras)},
+                "time_s": time.perf_counter() - t0}
+
+    def _restart_points(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """[P,3] points and [P,3] colours a restart seeds from (``splats.restart_points``)."""
+        if self.cfg.splats.restart_points == "model":
+            return self.seed_points
+        rec = retriangulated(with_cameras(self.scene.reconstruction, viewmats=self.cams.export_viewmats(),
+                                          intrinsics=self.cams.export_intrinsics()))
+        if len(rec.points3D) < 0.5 * len(self.seed_points[0]):  # the cameras lost the tracks: keep the model's
+            return self.seed_points
+        return points3d(rec)
+
     def _undistort_to(self, K: Optional[Mapping[int, Sequence[float]]]) -> None:
         """The photos undistorted to the intrinsics ``K`` (camera id -> full-resolution fx, fy, cx,
         cy), or to the model's where None; the loss's cached pixel weights follow."""
@@ -222,15 +268,16 @@ class Refiner:
             K = self.cams.camera_intrinsics().detach()
             self._undistort_to({cid: K[k].tolist() for k, cid in enumerate(sorted(self.scene.cameras))})
 
-    def _seed_splats(self) -> Splats:
+    def _seed_splats(self, xyz: Optional[torch.Tensor] = None, rgb: Optional[torch.Tensor] = None) -> Splats:
         s = self.cfg.splats
-        return Splats.from_points(*self.seed_points, sh_degree=s.sh_degree, init_opacity=s.init_opacity, knn=s.knn,
+        xyz, rgb = self.seed_points if xyz is None else (xyz, rgb)
+        return Splats.from_points(xyz, rgb, sh_degree=s.sh_degree, init_opacity=s.init_opacity, knn=s.knn,
                                   init_scale=s.init_scale)
 
     def restart_splats(self) -> None:
         """Splats seeded afresh from the SfM points, with a fresh optimiser and densification
         statistics; the cameras, their optimiser, the background and the exposure are kept."""
-        self.splats = self._seed_splats()
+        self.splats = self._seed_splats(*self._restart_points())
         self.opt = self._splat_optimizer()
         if isinstance(self.densifier, Densifier):
             self.densifier.reset_stats(len(self.splats))
@@ -585,7 +632,7 @@ class Refiner:
         if c.final_ba == "none" or self.cam_opt is None or self.step < c.warmup or self.mostly_lone:
             return False, False
         poses = c.poses and bool(self.cams.pose_free.any())
-        focal = c.final_ba == "poses+focal" and c.focal and bool(self.cams.intr_free.any())
+        focal = c.final_ba in ("poses+focal", "all") and c.focal and bool(self.cams.intr_free.any())
         return poses, focal
 
     @torch.no_grad()
@@ -607,13 +654,18 @@ class Refiner:
         if not start.points3D:  # no track seen by two images from apart: nothing to adjust to
             self.ba_report.update(poses=False, focal=False, skipped="no tracks")
             return
-        out = adjust_to_tracks(start, poses=poses, focal=focal, constant_images=fixed_images,
+        free_pp = self.cfg.cameras.final_ba == "all" and self.cfg.cameras.principal_point
+        if free_pp:  # every shared camera's principal point too; lone ones follow lone_pp_from_tracks
+            fixed_cameras = sorted(set(fixed_cameras) | {cid for k, cid in enumerate(cams.camera_ids)
+                                                         if bool(self.lone_cameras[k])})
+        out = adjust_to_tracks(start, poses=poses, focal=focal, principal_point=free_pp, constant_images=fixed_images,
                                constant_cameras=fixed_cameras, triangulated=True)
         lone, limit, std = (self._lone_pp_cameras() if focal else []), self.cfg.cameras.lone_pp_from_tracks, {}
         if lone:
             out, std = principal_points_from_tracks(out, lone, limit, poses=poses, focal=focal,
                                                     constant_images=fixed_images)
-        pinned = torch.tensor([std.get(cid, math.inf) <= limit for cid in cams.camera_ids])
+        pinned = torch.tensor([std.get(cid, math.inf) <= limit or (free_pp and not bool(self.lone_cameras[k]))
+                               for k, cid in enumerate(cams.camera_ids)])
         V0 = cams.viewmats()
         V = torch.stack([torch.from_numpy(image_pose(out, iid)) for iid in cams.image_ids])
         f = focal_lengths(out, cams.camera_ids)
@@ -733,20 +785,21 @@ class Refiner:
         final = self.evaluate(refined=True)
         self._undistort_to(None)  # the input cameras are scored on the photos as they undistort them
         input_cams = self.evaluate(refined=False)
-        V0 = self.cams.viewmats0
+        V_in = torch.stack([torch.from_numpy(image_pose(scene.input_reconstruction, im.image_id)) for im in scene.images])
         V1 = self.cams.viewmats()
         # remove the similarity gauge: align the refined centres onto the input's
-        sim = umeyama(_centres(V1).numpy(), _centres(V0).numpy())
+        sim = umeyama(_centres(V1).numpy(), _centres(V_in).numpy())
         s, R, t = float(sim.scale), torch.as_tensor(sim.rotation), torch.as_tensor(sim.translation)
         V = _apply_sim3(V1, s, R, t)
         _transform_splats(self.splats, s, R, t)
-        K0 = self.cams.intrinsics0
+        K0 = torch.tensor([pinhole_intrinsics(scene.input_reconstruction.camera(cid)) for cid in sorted(scene.cameras)],
+                          dtype=torch.float64)  # the input's, before any adjustment
         K1 = self.cams.camera_intrinsics()
         viewmats = {im.image_id: V[k].numpy() for k, im in enumerate(scene.images)}
         intrinsics = {cid: tuple(float(v) for v in K1[k]) for k, cid in enumerate(sorted(scene.cameras))}
-        D = V @ torch.linalg.inv(V0)
+        D = V @ torch.linalg.inv(V_in)
         rot = rotation_angle_deg(D[:, :3, :3])
-        shift = torch.linalg.norm(_centres(V) - _centres(V0), dim=1)
+        shift = torch.linalg.norm(_centres(V) - _centres(V_in), dim=1)
         images = [{"image_id": im.image_id, "name": im.name, "rotation_deg": float(rot[k]),
                    "translation": float(shift[k]), "translation_rel": float(shift[k]) / self.scene_size,
                    "psnr_before": self.warmup_eval["per_image_psnr"][k], "psnr_after": final["per_image_psnr"][k]}
@@ -756,7 +809,7 @@ class Refiner:
             cameras.append({"camera_id": cid, "model": scene.cameras[cid].model,
                             "before": dict(zip(("fx", "fy", "cx", "cy"), map(float, K0[k]))),
                             "after": dict(zip(("fx", "fy", "cx", "cy"), map(float, K1[k])))})
-        reproj_before = reprojection_errors(scene.reconstruction)
+        reproj_before = reprojection_errors(scene.input_reconstruction)
         reproj_after = reprojection_errors(scene.reconstruction, viewmats=viewmats, intrinsics=intrinsics)
         report = {
             "images": images,
@@ -770,7 +823,7 @@ class Refiner:
             # "retriangulated": the points re-fitted to the cameras first, so the figure judges the
             # cameras alone (consistency with the feature tracks), not the SfM points they came with
             "reprojection_px": {"before": reproj_before, "after": reproj_after,
-                                "before_retriangulated": retriangulated_reprojection_errors(scene.reconstruction),
+                                "before_retriangulated": retriangulated_reprojection_errors(scene.input_reconstruction),
                                 "after_retriangulated": retriangulated_reprojection_errors(
                                     scene.reconstruction, viewmats=viewmats, intrinsics=intrinsics)},
             "gauge": {"scale": s, "rotation_deg": float(rotation_angle_deg(R[None])[0]),
@@ -778,6 +831,7 @@ class Refiner:
             "iterations": self.cfg.optim.steps,
             "mostly_lone_cameras": self.mostly_lone,  # then no restarts and no final_ba
             "splat_restarts": self.restart_steps,
+            "initial_ba": self.initial_ba_report,
             "final_ba": self.ba_report,
             "skipped_steps": self.skipped,
             "gaussians": len(self.splats),

@@ -966,6 +966,7 @@ class Scene:
         check_images: bool = True,
     ):
         self.reconstruction = reconstruction
+        self.input_reconstruction = reconstruction  # the model as loaded (:meth:`adopt` replaces the other)
         self.images_dir = Path(images_dir)
         self.downscale = float(downscale)
         self.model_format = model_format
@@ -1000,6 +1001,28 @@ class Scene:
         self._cache = _LRUCache(cache_bytes)
         self._maps = _LRUCache(max(cache_bytes // 4, 64 << 20))
         self._undistort_K: dict[int, tuple[float, float, float, float]] = {}  # where not the model's
+
+    def adopt(self, reconstruction: pycolmap.Reconstruction) -> None:
+        """Take the cameras (intrinsics, distortion), poses and points of ``reconstruction``, a
+        re-adjusted copy of this scene's model with the same images and cameras. The model as it
+        was loaded stays in ``input_reconstruction``; every cached image, pyramid, mask and map is
+        dropped, since the photos now undistort with the new distortion."""
+        if sorted(reconstruction.reg_image_ids()) != [im.image_id for im in self.images] or \
+                sorted(reconstruction.cameras) != sorted(self.cameras):
+            raise ValueError("adopt: the reconstruction must have this scene's images and cameras")
+        for cid in sorted(reconstruction.cameras):
+            cam = reconstruction.camera(cid)
+            old = self.cameras[cid]
+            fx, fy, cx, cy = pinhole_intrinsics(cam)
+            dist = tuple(float(c) for c in _dist_coeffs(cam.model_name, cam.params))
+            self.cameras[cid] = CameraInfo(cid, old.model, old.width, old.height, fx, fy, cx, cy,
+                                           old.render_width, old.render_height, dist)
+        for im in self.images:
+            im.viewmat = torch.from_numpy(image_pose(reconstruction, im.image_id))
+        self.reconstruction = reconstruction
+        self._undistort_K.clear()
+        self._maps.clear()
+        self._cache.clear()
 
     # --- construction ---------------------------------------------------------------------
     @classmethod

@@ -16,7 +16,7 @@ import numpy as np
 import pycolmap
 import torch
 
-from .metrics import bundle_adjust, tracks_intrinsics
+from .metrics import bundle_adjust, tracks_intrinsics, umeyama
 from .scene import all_observations, image_pose, pinhole_intrinsics
 
 
@@ -101,13 +101,45 @@ def retriangulated(rec: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
 
 
 def adjust_to_tracks(rec: pycolmap.Reconstruction, *, poses: bool = True, focal: bool = True,
-                     constant_images=(), constant_cameras=(), triangulated: bool = False) -> pycolmap.Reconstruction:
-    """A bundle adjustment of ``rec``'s poses (and focal lengths) on its tracks, the points
-    triangulated from its cameras first (``triangulated``: ``rec`` is :func:`retriangulated`
-    already); principal points and distortion held, and the poses of ``constant_images`` and the
+                     principal_point: bool = False, constant_images=(), constant_cameras=(),
+                     triangulated: bool = False) -> pycolmap.Reconstruction:
+    """A bundle adjustment of ``rec``'s poses (and focal lengths, and principal points if asked)
+    on its tracks, the points triangulated from its cameras first (``triangulated``: ``rec`` is
+    :func:`retriangulated` already); distortion held, and the poses of ``constant_images`` and the
     intrinsics of ``constant_cameras`` (ids)."""
     return bundle_adjust(rec if triangulated else retriangulated(rec), poses=poses, focal=focal,
-                         constant_images=constant_images, constant_cameras=constant_cameras)
+                         principal_point=principal_point, constant_images=constant_images,
+                         constant_cameras=constant_cameras)
+
+
+def lone_camera_ids(rec: pycolmap.Reconstruction) -> list[int]:
+    """Ids of the cameras that one registered image alone sees."""
+    counts: dict[int, int] = {}
+    for iid in rec.reg_image_ids():
+        cid = int(rec.image(iid).camera_id)
+        counts[cid] = counts.get(cid, 0) + 1
+    return sorted(cid for cid, n in counts.items() if n == 1)
+
+
+def adjust_everything(rec: pycolmap.Reconstruction, *, poses: bool = True, focal: bool = True,
+                      principal_point: bool = True, constant_images=(), constant_cameras=()) -> pycolmap.Reconstruction:
+    """A bundle adjustment of ``rec`` on its tracks with the points, the poses, the focal lengths,
+    the principal points and the distortion free (each group as asked; the distortion always), its
+    SfM points as the start; the poses of ``constant_images`` and the intrinsics of
+    ``constant_cameras`` (ids) held. The result is moved by the similarity that maps its camera
+    centres back onto ``rec``'s (points with them), so it stays in the input's frame and scale.
+
+    This is what SfM leaves undone when it holds the principal point at the image centre, and it
+    corrects a distortion SfM guessed before the photos are undistorted with it."""
+    out = bundle_adjust(rec, poses=poses, focal=focal, principal_point=principal_point, distortion=True,
+                        constant_images=constant_images, constant_cameras=constant_cameras)
+    if poses and not constant_images:
+        ids = sorted(rec.reg_image_ids())
+        src = np.array([out.image(i).projection_center() for i in ids])
+        dst = np.array([rec.image(i).projection_center() for i in ids])
+        sim = umeyama(src, dst)
+        out.transform(pycolmap.Sim3d(float(sim.scale), pycolmap.Rotation3d(sim.rotation), sim.translation))
+    return out
 
 
 def principal_points_from_tracks(rec: pycolmap.Reconstruction, camera_ids, max_std_px: float, *, poses: bool = True,

@@ -294,3 +294,41 @@ def _renoised(ref: pycolmap.Reconstruction, rng, sigma: float) -> pycolmap.Recon
             if p.has_point3D():
                 p.xy = cam.img_from_cam(im.cam_from_world() * rec.points3D[p.point3D_id].xyz) + rng.normal(0, sigma, 2)
     return rec
+
+
+def _orbit_model(fold: bool = False, jitter: float = 0.0):
+    """A ring of 12 cameras looking at the origin; ``fold``: the second half of the ring mirrored
+    onto the first (a reconstruction folded in two), ``jitter``: centres moved by that much."""
+    from posesplat.truth import TruthScene, _look_at, truth_model
+
+    rng = np.random.default_rng(3)
+    poses = []
+    for i in range(12):
+        a = 2 * math.pi * i / 12
+        if fold and i >= 6:
+            a = -a  # half the orbit laid onto the other half
+        eye = np.array([4 * math.cos(a), -1.0, 4 * math.sin(a)]) + rng.normal(0, jitter, 3)
+        poses.append(_look_at(eye, np.zeros(3), np.array([0.0, -1.0, 0.0])))
+    return truth_model(TruthScene("ring", None, 320, 240, (300.0, 300.0, 160.0, 120.0), np.stack(poses)))
+
+
+def test_pose_errors_report_a_poor_alignment_of_a_folded_model():
+    ref = _orbit_model()
+    good = pose_errors(_orbit_model(jitter=0.02), ref)["alignment"]
+    folded = pose_errors(_orbit_model(fold=True), ref)["alignment"]
+    assert not good["poor"] and good["residual_rel"] < 0.02
+    assert folded["poor"] and folded["residual_rel"] > 0.3
+
+
+def test_eval_warns_on_a_poor_alignment(tmp_path, capsys):
+    from posesplat import cli
+
+    ref, pred = tmp_path / "ref", tmp_path / "pred"
+    for path, rec in ((ref, _orbit_model()), (pred, _orbit_model(fold=True))):
+        path.mkdir()
+        rec.write_text(str(path))
+    assert cli.main(["eval", str(pred), str(ref)]) == 0
+    err = capsys.readouterr().err
+    assert "warning" in err and "similarity" in err
+    assert cli.main(["eval", str(ref), str(ref)]) == 0
+    assert "warning" not in capsys.readouterr().err
