@@ -106,7 +106,12 @@ def sfm_model(folder: Path, variant: str) -> Path:
     """pycolmap's SfM of the scene's photos with a ``variant`` camera (built once)."""
     model = folder / f"sfm-{variant}" / "sparse-input"
     if not (model / "cameras.bin").exists():
-        rec = run_sfm(folder / "images", folder / f"sfm-{variant}" / "work", camera_model=variant)
+        # another variant's features and matches where there are some: extraction and exhaustive
+        # matching are most of the SfM's time, and they do not depend on the camera model
+        dbs = sorted(folder.glob("sfm-*/work/database.db"))
+        done = [d for d in dbs if (d.parents[1] / "sparse-input" / "cameras.bin").exists()]
+        rec = run_sfm(folder / "images", folder / f"sfm-{variant}" / "work", camera_model=variant,
+                      database=done[0] if done else None)
         model.mkdir(parents=True, exist_ok=True)
         rec.write_binary(str(model))
     return model

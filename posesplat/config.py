@@ -179,6 +179,11 @@ class CamerasConfig:
     # the input's camera centres; the photos undistort with its distortion and the splats start
     # from its points. Not where most images have a camera of their own. none | all
     initial_ba: Literal["none", "all"] = "all"
+    # the model's keypoints in the photometric loss too: this weight x the mean Huber cost (full-
+    # resolution pixels, 2 px) of the image's reprojection residuals against its tracks' points
+    # (held, triangulated afresh at each splat restart); pulls the cameras to the tracks where the
+    # photos leave them free. 0 = off
+    track_weight: float = 0.0
     fixed_images: list[str] = field(default_factory=list)  # image names held fixed
     fixed_cameras: list[int] = field(default_factory=list)  # COLMAP camera ids held fixed
     warmup: int = 50  # splat-only steps before the cameras move (longer: the splats absorb the camera errors)
@@ -224,6 +229,7 @@ class CamerasConfig:
         c.at_least("lone_camera_warmup", 0)
         c.at_least("final_ba_splat_steps", 0)
         c.at_least("lone_pp_from_tracks", 0.0)
+        c.at_least("track_weight", 0.0)
         c.between("intrinsics_momentum", 0.0, 0.9999)
         for name in ("lr_pose", "lr_focal", "lr_pp"):
             c.at_least(name, 0.0)

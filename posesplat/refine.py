@@ -26,7 +26,7 @@ from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_err
                       with_cameras)
 from .render import render, set_num_threads
 from .scene import Scene, image_pose, pinhole_intrinsics, points3d
-from .tracks import (adjust_everything, adjust_to_tracks, focal_lengths, lone_camera_ids, principal_points,
+from .tracks import (TrackTerm, adjust_everything, adjust_to_tracks, focal_lengths, lone_camera_ids, principal_points,
                      principal_points_from_tracks, retriangulated)
 
 
@@ -196,6 +196,8 @@ class Refiner:
         else:
             self.densifier = None
         self._weight_cache: dict = {}  # (camera id, pyramid factor) -> the loss's pixel weights
+        self.track_term = (TrackTerm(scene.reconstruction, [im.image_id for im in scene.images])
+                           if cfg.cameras.track_weight > 0 and self.cam_opt is not None else None)
         self.step = 0
         self.elapsed = 0.0
         self.order: list[int] = []
@@ -278,6 +280,8 @@ class Refiner:
         """Splats seeded afresh from the SfM points, with a fresh optimiser and densification
         statistics; the cameras, their optimiser, the background and the exposure are kept."""
         self.splats = self._seed_splats(*self._restart_points())
+        if self.track_term is not None:
+            self.track_term.retriangulate(self.cams.viewmats().detach())
         self.opt = self._splat_optimizer()
         if isinstance(self.densifier, Densifier):
             self.densifier.reset_stats(len(self.splats))
@@ -390,6 +394,10 @@ class Refiner:
         self._set_lrs(step)
         out, target, img = self.render_view(index, factor, sh_degree=degree)
         loss = self._loss(img, target, self._weights(index, factor, target))
+        if self.track_term is not None and not splats_only:
+            row = self.cams.camera_index[index]
+            loss = loss + cfg.cameras.track_weight * self.track_term.cost(
+                index, self.cams.viewmat(index), self.cams.camera_intrinsics()[row])
         if isinstance(self.densifier, MCMCDensifier):
             loss = loss + self.densifier.regularizer(self.splats)
         self._zero_grad()

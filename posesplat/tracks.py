@@ -1,6 +1,7 @@
-"""The model's feature tracks: points triangulated from given cameras, and the poses and focal
-lengths re-adjusted to the tracks with the principal point held (but that of a camera one image
-alone sees, where the tracks pin it: :func:`principal_points_from_tracks`).
+"""The model's feature tracks: points triangulated from given cameras, the cameras adjusted to the
+tracks (:func:`adjust_everything` with every intrinsic free; :func:`adjust_to_tracks` with the
+principal point held, but that of a camera one image alone sees where the tracks pin it:
+:func:`principal_points_from_tracks`), and the tracks as a differentiable cost (:class:`TrackTerm`).
 
 A track is one 3D point's 2D keypoints in the images that saw it. Nothing here uses the model's 3D
 point positions: the points are triangulated from the cameras given (:func:`triangulate`), so the
@@ -185,3 +186,43 @@ def focal_lengths(rec: pycolmap.Reconstruction, camera_ids) -> torch.Tensor:
 def principal_points(rec: pycolmap.Reconstruction, camera_ids) -> torch.Tensor:
     """[C,2] float64 (cx, cy) at full resolution of ``camera_ids``."""
     return torch.tensor([pinhole_intrinsics(rec.camera(cid))[2:] for cid in camera_ids], dtype=torch.float64)
+
+
+class TrackTerm:
+    """The model's keypoints as a differentiable cost on the cameras: each image's keypoints
+    against its tracks' 3D points (held; :meth:`retriangulate` moves them), in the pixels of the
+    undistorted photos the photometric fit sees.
+
+    ``rec``: the model whose cameras undistort the photos (its distortion and intrinsics map the
+    keypoints into the pinhole frame once); ``image_ids`` the images in the refiner's order.
+    """
+
+    def __init__(self, rec: pycolmap.Reconstruction, image_ids):
+        tracks = Tracks.from_reconstruction(rec)
+        if tracks.image_ids != list(image_ids):
+            raise ValueError("TrackTerm: the model's registered images must be the refiner's, in its order")
+        self.tracks = tracks
+        self.X = torch.tensor(np.array([rec.points3D[int(p)].xyz for p in tracks.point_ids]).reshape(-1, 3),
+                              dtype=torch.float64)
+        self.uv = []  # per image [M_i,2]: the keypoints in the undistorted photo's pixels
+        for iid, ray in zip(tracks.image_ids, tracks.ray):
+            fx, fy, cx, cy = pinhole_intrinsics(rec.camera(rec.image(iid).camera_id))
+            self.uv.append(torch.stack([fx * ray[:, 0] + cx, fy * ray[:, 1] + cy], 1))
+
+    def retriangulate(self, viewmats: torch.Tensor) -> None:
+        """The points triangulated afresh from ``viewmats`` [N,4,4] (a point that fails keeps its place)."""
+        X = triangulate(self.tracks, viewmats)
+        ok = torch.isfinite(X).all(1)
+        self.X[ok] = X[ok]
+
+    def cost(self, index: int, viewmat: torch.Tensor, K: torch.Tensor, delta_px: float = 2.0) -> torch.Tensor:
+        """Mean Huber cost (pixels, ``delta_px``) of image ``index``'s reprojection residuals under
+        ``viewmat`` [4,4] and full-resolution ``K`` (fx, fy, cx, cy); 0 for an image without tracks."""
+        idx = self.tracks.point[index]
+        if len(idx) == 0:
+            return viewmat.new_zeros(())
+        pc = self.X[idx] @ viewmat[:3, :3].T + viewmat[:3, 3]
+        z = pc[:, 2].clamp_min(1e-9)
+        u = torch.stack([K[0] * pc[:, 0] / z + K[2], K[1] * pc[:, 1] / z + K[3]], 1)
+        r = torch.linalg.norm(u - self.uv[index], dim=1)
+        return torch.where(r <= delta_px, 0.5 * r**2, delta_px * (r - 0.5 * delta_px)).mean()

@@ -90,13 +90,17 @@ def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
 def garden_scene(npz: str | os.PathLike, views: int = 36, width: int = 800, height: int = 600,
                  focal: float = 600.0, pp_offset: tuple[float, float] = (-6.0, 9.0),
                  arc_deg: float = 120.0) -> TruthScene:
-    """The garden's real COLMAP point cloud as splats (one per point, its kNN size, nearly opaque),
+    """The garden's real COLMAP point cloud as splats (one per point, half its kNN size, nearly opaque),
     seen by a person walking an arc of ``arc_deg`` about the table through the three real cameras'
     centres (their circle, their height), looking at where the real cameras' axes meet."""
     d = np.load(npz)
     xyz = torch.from_numpy(d["means3d"].astype(np.float64))
     rgb = torch.from_numpy(d["colors"].astype(np.float64) / 255.0)
-    splats = Splats.from_points(xyz, rgb, sh_degree=0, init_opacity=0.9, knn=3)
+    splats = Splats.from_points(xyz, rgb, sh_degree=0, init_opacity=0.9, knn=3, init_scale=0.5)
+    # isolated points (the largest 5 % of kNN sizes: floaters, the far background) would fog the views
+    keep = splats.log_scales[:, 0] <= torch.quantile(splats.log_scales[:, 0], 0.95)
+    splats = Splats(*(getattr(splats, k).detach()[keep] for k in
+                      ("means", "log_scales", "quats", "opacity_logits", "sh0", "shN")))
     V = d["viewmats"].astype(np.float64)
     R, t = V[:, :3, :3], V[:, :3, 3]
     C = -np.einsum("nji,nj->ni", R, t)  # camera centres
@@ -204,15 +208,36 @@ def truth_model(scene: TruthScene) -> pycolmap.Reconstruction:
     return rec
 
 
+def _recast_cameras(db_path: Path, camera_model: str) -> None:
+    """Every camera of a feature database given ``camera_model``, with the focal length, size and
+    prior flag it had (SfM's start; its other parameters at their defaults: the centre, no distortion)."""
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for cam in db.read_all_cameras():
+            new = pycolmap.Camera.create(cam.camera_id, camera_model, cam.mean_focal_length(), cam.width, cam.height)
+            new.has_prior_focal_length = cam.has_prior_focal_length
+            db.update_camera(new)
+    finally:
+        db.close()
+
+
 def run_sfm(images: str | os.PathLike, work: str | os.PathLike, camera_model: str = "SIMPLE_RADIAL",
-            threads: int = 0) -> pycolmap.Reconstruction:
+            threads: int = 0, database: str | os.PathLike | None = None) -> pycolmap.Reconstruction:
     """pycolmap's SfM with its defaults on every photo of ``images``: SIFT features with one shared
     camera of ``camera_model``, exhaustive matching, incremental mapping. ``work`` (made afresh)
-    holds the database and the mapper's models. Returns the model with the most registered images."""
+    holds the database and the mapper's models. ``database``: a feature database of these photos
+    made by this function with another model, whose features and verified matches are taken
+    instead of computing them again (the same as computing them: the cameras start alike, the
+    centre and no distortion), its cameras given ``camera_model``. Returns the model with the most
+    registered images."""
     work = Path(work)
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     db = work / "database.db"
+    if database is not None:
+        shutil.copyfile(database, db)
+        _recast_cameras(db, camera_model)
+        return _map(db, images, work, threads)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
     extraction = pycolmap.FeatureExtractionOptions()
@@ -224,6 +249,10 @@ def run_sfm(images: str | os.PathLike, work: str | os.PathLike, camera_model: st
     matching.num_threads = threads or -1
     matching.use_gpu = False
     pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
+    return _map(db, images, work, threads)
+
+
+def _map(db: Path, images, work: Path, threads: int) -> pycolmap.Reconstruction:
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = threads or -1
     models = pycolmap.incremental_mapping(db, images, work / "sparse", options=options)

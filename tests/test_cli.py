@@ -56,3 +56,16 @@ def test_a_reader_that_leaves_early_gets_no_traceback(tmp_path):
     err = p.stderr.read().decode()
     assert p.wait(timeout=120) == 1, err
     assert err == ""
+
+
+def test_the_demo_improves_every_median_it_prints(tmp_path):
+    """refine-cameras --demo: rotation, translation, focal length and principal point all end
+    closer to the truth than the input model's."""
+    import json
+
+    from posesplat import cli
+
+    assert cli.main_refine(["--demo", "--quiet", "--no-rerun", "--out", str(tmp_path / "o")]) == 0
+    ref = json.loads((tmp_path / "o" / "report.json").read_text())["against_reference"]
+    for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px"):
+        assert ref["after"][k]["median"] < ref["before"][k]["median"], k

@@ -166,3 +166,58 @@ def test_the_tracks_give_back_a_lone_cameras_principal_point_where_they_pin_it(d
         assert moved == (std[cid] <= limit), cid
     none, _ = principal_points_from_tracks(noisy, lone, 0.0)
     assert none is noisy
+
+
+def test_adjust_everything_frees_the_principal_point_and_keeps_the_frame(demo):
+    """The demo's SfM-like model holds its principal point at the centre, 6.5 px off the truth's,
+    and its focal length 2 % long: with every intrinsic free the tracks find both, and the result
+    stays on the input's camera centres."""
+    from posesplat.tracks import adjust_everything
+    from posesplat.metrics import camera_centers
+
+    rec = pycolmap.Reconstruction(str(demo / "sparse" / "0"))
+    ref = pycolmap.Reconstruction(str(demo / "reference" / "0"))
+    out = adjust_everything(rec)
+    before, after = pose_errors(rec, ref), pose_errors(out, ref)
+    assert after["pp_px"]["median"] < 1.0 < 6.0 < before["pp_px"]["median"]
+    assert after["focal_pct"]["median"] < 0.2 * before["focal_pct"]["median"]
+    assert after["rotation_deg"]["median"] < 0.5 * before["rotation_deg"]["median"]
+    ids = sorted(rec.reg_image_ids())
+    shift = np.linalg.norm(camera_centers(out, ids) - camera_centers(rec, ids), axis=1)
+    assert float(np.median(shift)) < 0.05 * float(np.median(np.linalg.norm(camera_centers(rec, ids), axis=1)))
+    held = adjust_everything(rec, principal_point=False)
+    assert pinhole_intrinsics(held.camera(1))[2:] == pinhole_intrinsics(rec.camera(1))[2:]
+
+
+def test_track_term_is_zero_at_exact_cameras_and_its_gradient_is_right():
+    """TrackTerm's cost vanishes where the keypoints are exact projections, grows when the
+    principal point moves, and autograd's gradient in the principal point matches differences."""
+    from posesplat.tracks import TrackTerm
+    from posesplat.truth import TruthScene, truth_model
+
+    X, V, tracks = _synthetic()
+    scene = TruthScene("s", None, 320, 240, (300.0, 300.0, 165.0, 118.0), V.numpy())
+    rec = truth_model(scene)
+    K = torch.tensor(scene.K, dtype=torch.float64)
+    for i, v in enumerate(V):
+        Xc = X @ v[:3, :3].T + v[:3, 3]
+        uv = (Xc[:, :2] / Xc[:, 2:]) * K[:2] + K[2:]
+        rec.image(i + 1).points2D = pycolmap.Point2DList([pycolmap.Point2D(p.numpy()) for p in uv])
+    for j in range(len(X)):
+        track = pycolmap.Track()
+        for i in range(len(V)):
+            track.add_element(i + 1, j)
+        rec.add_point3D(X[j].numpy(), track, np.zeros(3, dtype=np.uint8))
+    term = TrackTerm(rec, sorted(rec.reg_image_ids()))
+    assert float(term.cost(2, V[2], K)) < 1e-12
+    Kp = K.clone().requires_grad_(True)
+    moved = Kp + torch.tensor([0.0, 0.0, 1.5, -0.5], dtype=torch.float64)
+    c = term.cost(2, V[2], moved)
+    c.backward()
+    assert float(c.detach()) == pytest.approx(0.5 * (1.5**2 + 0.5**2), rel=1e-6)  # every keypoint 1.58 px off
+    h = 1e-6
+    for k in (2, 3):
+        e = torch.zeros(4, dtype=torch.float64)
+        e[k] = h
+        fd = (term.cost(2, V[2], moved.detach() + e) - term.cost(2, V[2], moved.detach() - e)) / (2 * h)
+        assert float(Kp.grad[k]) == pytest.approx(float(fd), rel=1e-5)

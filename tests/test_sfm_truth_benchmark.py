@@ -1,0 +1,51 @@
+"""benchmarks/sfm_truth.py end to end on the tiny procedural scene: photos rendered at 2x and
+saved as JPEG, pycolmap's SfM, the bundle-adjustment baseline and a short posesplat run, all scored
+against the exactly known cameras."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from benchmark_scripts import load_benchmark
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    bench = load_benchmark("sfm_truth")
+    tmp = tmp_path_factory.mktemp("sfm_truth")
+    out, md = tmp / "r.json", tmp / "r.md"
+    assert bench.main(["--scene", "tiny", "--cache", str(tmp / "cache"), "--variants", "PINHOLE",
+                       "--methods", "colmap", "ba", "posesplat", "--parallel", "1", "--json", str(out),
+                       "--md", str(md)]) == 0
+    return json.loads(out.read_text()), md.read_text(), tmp / "cache"
+
+
+def test_the_scene_goes_through_pycolmaps_sfm_and_every_method_is_scored(run):
+    doc, md, cache = run
+    row = doc["results"]["PINHOLE"]
+    assert row["registered"] == row["of"] == 10 and row["points"] > 100
+    # SfM held the principal point at the image centre: the truth's is (6, -5) px off it
+    assert row["colmap_camera"][2:] == [160.0, 120.0]
+    assert row["colmap"]["pp_px"] == pytest.approx(math.hypot(6, 5), abs=1e-6)
+    for method in ("colmap", "ba", "posesplat"):
+        assert all(math.isfinite(row[method][k]) for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px"))
+        assert row[method]["images"] == 10
+    # the photos are JPEGs rendered at 2x, the truth a camera-only model
+    assert len(list((cache / "tiny" / "images").glob("*.jpg"))) == 10
+    assert (cache / "tiny" / "truth" / "images.txt").exists()
+    assert f"| ba | {row['ba']['rotation_deg']:.4g} |" in md
+
+
+def test_the_baseline_frees_the_principal_point(run):
+    row = run[0]["results"]["PINHOLE"]
+    assert row["ba"]["pp_px"] < 0.5 * row["colmap"]["pp_px"]
+
+
+def test_an_off_centre_principal_point_is_recovered_from_sfm_input(run):
+    """posesplat's default on SfM output (pp held at the centre, points from the wrong cameras)
+    brings the principal point and the rotations much closer to the truth."""
+    row = run[0]["results"]["PINHOLE"]
+    assert row["posesplat"]["pp_px"] < 0.5 * row["colmap"]["pp_px"]
+    assert row["posesplat"]["rotation_deg"] < 0.75 * row["colmap"]["rotation_deg"]
