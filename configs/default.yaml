@@ -1,41 +1,44 @@
 # posesplat refine-cameras: the defaults, every key (posesplat/config.py is the schema).
 # Any other config file may give only the keys it changes: it is merged over these defaults.
 # On the command line: refine-cameras --config configs/x.yaml --set optim.steps=500 --set cameras.focal=false
+# Each number's comment starts with its range ([lo, hi] closed, (lo, hi) open ends; for a list, each
+# element's), the schema's in posesplat/config.py: a value outside it is refused, naming the key.
+# A config file is at most 1 MiB of UTF-8 YAML, nested at most 32 levels, without aliases (*name).
 
 data:
-  downscale: 4.0          # images are rendered at 1/downscale of full resolution (>= 1)
-  cache_mb: 1024          # bound of the decoded-image cache, MiB
-  max_images: 0           # use at most this many images; 0 = all
+  downscale: 4.0          # [1.0, 100.0] images are rendered at 1/downscale of full resolution
+  cache_mb: 1024          # [0, 1048576] bound of the decoded-image cache, MiB
+  max_images: 0           # [0, 1000000] use at most this many images; 0 = all
   reundistort: false      # re-undistort the photos about the refined intrinsics at each restart
                           # and after the final adjustment (measured: no gain on fox; docs/accuracy.md)
 
 splats:
-  sh_degree: 3            # final spherical-harmonics degree (0..3)
-  sh_every: 400           # raise the active SH degree by one every N steps
-  init_opacity: 0.1       # opacity of the Gaussians seeded from the COLMAP points, in (0, 1)
-  knn: 3                  # initial scale from the mean distance to this many nearest points
-  init_scale: 1.0         # factor on that scale (> 0); the demo's sparse points use 0.1, fox is worse at it (docs/accuracy.md)
+  sh_degree: 3            # [0, 3] final spherical-harmonics degree
+  sh_every: 400           # (0, 1000000] raise the active SH degree by one every N steps
+  init_opacity: 0.1       # (0.0, 1.0) opacity of the Gaussians seeded from the COLMAP points
+  knn: 3                  # (0, 64] initial scale from the mean distance to this many nearest points
+  init_scale: 1.0         # (0.0, 1000.0] factor on that scale; the demo's sparse points use 0.1, fox is worse at it (docs/accuracy.md)
   strategy: 3dgs          # densification: 3dgs | mcmc | none
-  densify_from: 200       # first step that densifies
-  densify_until: 2500     # last step that densifies (>= densify_from); after the last restart too
-  densify_every: 100      # densify every N steps
-  grad_threshold_ndc: 0.0002  # densify where the mean 2D-mean gradient exceeds this (3DGS NDC units)
-  prune_opacity: 0.005    # prune Gaussians fainter than this
-  max_gaussians: 150000   # upper bound on the number of Gaussians
-  opacity_reset_every: 0  # reset opacities every N steps; 0 = never
+  densify_from: 200       # [0, 1000000] first step that densifies
+  densify_until: 2500     # [0, 1000000] last step that densifies (>= densify_from); after the last restart too
+  densify_every: 100      # (0, 1000000] densify every N steps
+  grad_threshold_ndc: 0.0002  # (0.0, 1000.0] densify where the mean 2D-mean gradient exceeds this (3DGS NDC units)
+  prune_opacity: 0.005    # [0.0, 1.0) prune Gaussians fainter than this
+  max_gaussians: 150000   # (0, 10000000] upper bound on the number of Gaussians
+  opacity_reset_every: 0  # [0, 1000000] reset opacities every N steps; 0 = never
   learn_background: true  # a learned constant colour behind the splats (sky, walls beyond the points)
-  lr_means: 1.6e-4        # learning rates (>= 0)
-  hold_means_until: 0     # splat centres held (lr 0) before this step: the cameras move against the SfM geometry
-  restart_at: [300, 600, 900, 1200, 1500, 2000]  # steps at which the splats start again from the SfM
+  lr_means: 1.6e-4        # [0.0, 1e9] learning rate; the same range for all lr_*
+  hold_means_until: 0     # [0, 1000000] splat centres held (lr 0) before this step: the cameras move against the SfM geometry
+  restart_at: [300, 600, 900, 1200, 1500, 2000]  # each in [1, 1000000]: steps at which the splats start again from the SfM
                           # points, cameras kept: splats grown on camera errors lock part of them in, and the
                           # principal point comes back about 1 px per restart (fox, six perturbations: mean
                           # 1.9 px off with these six, 2.5 with four at 500-2000; docs/accuracy.md); [] = never;
                           # steps past the end are ignored; none where most images have a camera of their own
-  lr_scales: 5.0e-3
-  lr_quats: 1.0e-3
-  lr_opacity: 5.0e-2
-  lr_sh0: 2.5e-3
-  lr_shN: 1.25e-4
+  lr_scales: 5.0e-3       # [0.0, 1e9]
+  lr_quats: 1.0e-3        # [0.0, 1e9]
+  lr_opacity: 5.0e-2      # [0.0, 1e9]
+  lr_sh0: 2.5e-3          # [0.0, 1e9]
+  lr_shN: 1.25e-4         # [0.0, 1e9]
 
 cameras:
   poses: true             # refine every image's rotation and translation
@@ -43,54 +46,54 @@ cameras:
   principal_point: true   # refine each camera's cx, cy
   tie_fx_fy: false        # one focal length per camera (fx = fy moved together)
   fixed_images: []        # image names held fixed (e.g. [0001.jpg]); gauge anchors
-  fixed_cameras: []       # COLMAP camera ids whose intrinsics are held fixed
-  warmup: 50              # splat-only steps before the cameras move; a longer one lets the splats fit
+  fixed_cameras: []       # each in [1, 4294967295]: COLMAP camera ids whose intrinsics are held fixed
+  warmup: 50              # [0, 1000000] splat-only steps before the cameras move; a longer one lets the splats fit
                           # the input's camera errors first (fox: focal 1.6-2.1 % left after 300, 0.95-1.4 % after 50)
-  lone_camera_warmup: 300 # the intrinsics of a camera seen by one image only move from this step
+  lone_camera_warmup: 300 # [0, 1000000] the intrinsics of a camera seen by one image only move from this step
                           # (or from `warmup`, if later): only the splats hold such a focal length
-  lr_pose: 0.05           # Adam steps; with `condition`, in pixels a step moves the points
-  lr_focal: 0.1
-  lr_pp: 0.3
-  intrinsics_momentum: 0.98  # Adam beta1 of the focal and principal-point steps (shared, weakly observable)
+  lr_pose: 0.05           # [0.0, 1e9] Adam steps; with `condition`, in pixels a step moves the points
+  lr_focal: 0.1           # [0.0, 1e9]
+  lr_pp: 0.3              # [0.0, 1e9]
+  intrinsics_momentum: 0.98  # [0.0, 0.9999] Adam beta1 of the focal and principal-point steps (shared, weakly observable)
   condition: true         # scale steps so a unit step moves points ~1 px for every parameter
-  lr_decay: 0.1           # final lr / initial lr of the exponential schedule, all groups, in (0, 1]
-  polish_every: 0         # every N steps after the warm-up (and at the end): camera-only epochs, splats held; 0 = never
-  polish_epochs: 3        # epochs (every image once) of each polish, rates decaying 10x
+  lr_decay: 0.1           # (0.0, 1.0] final lr / initial lr of the exponential schedule, all groups
+  polish_every: 0         # [0, 1000000] every N steps after the warm-up (and at the end): camera-only epochs, splats held; 0 = never
+  polish_epochs: 3        # [1, 1000] epochs (every image once) of each polish, rates decaying 10x
   polish_intrinsics: true # focal length and principal point move in the polish too
-  lm_iterations: 2        # at the end, Levenberg-Marquardt iterations on each image's pose, splats held; 0 = none
+  lm_iterations: 2        # [0, 1000] at the end, Levenberg-Marquardt iterations on each image's pose, splats held; 0 = none
                           # (skipped when final_ba moves the poses: it would overwrite them)
   final_ba: poses+focal   # then the poses (and focal lengths) re-adjusted to the model's own feature tracks:
                           # a bundle adjustment, points triangulated from the cameras (never points3D), the
                           # principal points held where the photometric fit put them; none | poses | poses+focal;
                           # not where most images have a camera of their own (their intrinsics are too loose)
-  final_ba_splat_steps: 300  # splat-only steps after it, cameras held, so the splats fit the adjusted cameras
+  final_ba_splat_steps: 300  # [0, 1000000] splat-only steps after it, cameras held, so the splats fit the adjusted cameras
                           # (fox: 23.5 dB; 600 steps 23.7, 1200 23.9, each 300 about a minute on 2 cores)
-  lone_pp_from_tracks: 1.0 # with poses+focal: a camera one image alone sees (the others sharing theirs) takes its
+  lone_pp_from_tracks: 1.0 # [0.0, 10000.0] with poses+focal: a camera one image alone sees (the others sharing theirs) takes its
                           # principal point from the tracks too where they pin it to this 1-sigma (px) or better;
                           # the photos cannot tell it from a turn of that image; 0 = never
 
 optim:
-  steps: 3000             # optimisation steps (> 0)
-  batch: 1                # images per step
-  l1_weight: 0.8          # photometric loss = l1_weight * L1 + ssim_weight * (1 - SSIM)
-  ssim_weight: 0.2        # in [0, 1]
-  coarse_to_fine: [2, 1]      # pyramid factors relative to data.downscale, non-increasing;
+  steps: 3000             # (0, 1000000] optimisation steps
+  batch: 1                # (0, 10000] images per step
+  l1_weight: 0.8          # [0.0, 1000.0] photometric loss = l1_weight * L1 + ssim_weight * (1 - SSIM)
+  ssim_weight: 0.2        # [0.0, 1.0]
+  coarse_to_fine: [2, 1]      # each in [1, 64]: pyramid factors relative to data.downscale, non-increasing;
                               # [1] = no pyramid
-  coarse_to_fine_switch: []   # [] = equal parts of the steps, one per factor; else the steps at
+  coarse_to_fine_switch: []   # each in [1, 1000000]; [] = equal parts of the steps, one per factor; else the steps at
                               # which each next factor starts, e.g. [300, 900] for [4, 2, 1]
   exposure: false         # per-image affine colour compensation
   mask_invalid: false     # leave the undistorted photos' margins (filled from outside the photo) out of the loss
                           # (fox seeds 0 / 2: principal point 1.89 / 2.93 px with it, 1.12 / 2.22 without)
-  seed: 0
-  threads: 0              # kernel threads; 0 = all cores
+  seed: 0                 # [0, 4294967295]
+  threads: 0              # [0, 1024] kernel threads; 0 = all cores
 
 run:
-  log_every: 50           # print progress every N steps; 0 = never
-  checkpoint_every: 500   # write a checkpoint every N steps; 0 = never
+  log_every: 50           # [0, 1000000] print progress every N steps; 0 = never
+  checkpoint_every: 500   # [0, 1000000] write a checkpoint every N steps; 0 = never
   quiet: false
 
 rerun:
   enabled: true           # log to a rerun recording
-  every: 50               # log every N steps
-  images: 3               # how many images to log renders of
-  image_max_px: 256       # longest side of the logged images
+  every: 50               # (0, 1000000] log every N steps
+  images: 3               # [0, 1000] how many images to log renders of
+  image_max_px: 256       # [8, 16384] longest side of the logged images

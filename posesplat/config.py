@@ -37,6 +37,8 @@ import difflib
 import math
 import os
 import re
+import reprlib
+import stat
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -91,77 +93,78 @@ class ConfigError(InputError, ValueError):
 # ------------------------------------------------------------------------------------------------
 
 
+# Every number has its range here, in one place: ``_f(default, lo, hi)`` puts it in the field's
+# metadata; `check_ranges` checks every field (each element of a list) against it, and
+# `key_ranges` lists them for the docs (configs/default.yaml and the README give the same ranges).
+MAX_STEPS = 1_000_000  # optimisation steps and every key counted in steps
+MAX_LR = 1e9  # any learning rate (large ones diverge, and the run stops with a diagnosis)
+MAX_SEED = 2**32 - 1
+
+
+def _f(default: Any = dataclasses.MISSING, lo: float | None = None, hi: float | None = None, *,
+       lo_open: bool = False, hi_open: bool = False, factory: Any = None) -> Any:
+    """A dataclass field with its default and its range (``lo``/``hi`` None: unbounded that side;
+    for a list, the range of each element)."""
+    md = {"range": (lo, hi, lo_open, hi_open)}
+    if factory is not None:
+        return field(default_factory=factory, metadata=md)
+    return field(default=default, metadata=md)
+
+
 @dataclass
 class DataConfig:
-    downscale: float = 4.0  # images are rendered at 1/downscale of full resolution
-    cache_mb: int = 1024  # bound of the decoded-image cache
-    max_images: int = 0  # 0 = all
+    downscale: float = _f(4.0, 1.0, 100.0)  # images are rendered at 1/downscale of full resolution
+    cache_mb: int = _f(1024, 0, 1 << 20)  # bound of the decoded-image cache
+    max_images: int = _f(0, 0, 1_000_000)  # 0 = all
     # undistorted photos are re-made with the refined intrinsics at each splat restart and after the
     # final adjustment: the distortion is taken about the camera's fx, fy, cx, cy
     reundistort: bool = False
 
     def _check(self, c: _Checker) -> None:
-        c.at_least("downscale", 1.0)
-        c.at_least("cache_mb", 0)
-        c.at_least("max_images", 0)
+        pass
 
 
 @dataclass
 class SplatsConfig:
-    sh_degree: int = 3
-    sh_every: int = 400  # raise the active SH degree every N steps
-    init_opacity: float = 0.1
-    knn: int = 3
+    sh_degree: int = _f(3, 0, 3)
+    sh_every: int = _f(400, 0, MAX_STEPS, lo_open=True)  # raise the active SH degree every N steps
+    init_opacity: float = _f(0.1, 0.0, 1.0, lo_open=True, hi_open=True)
+    knn: int = _f(3, 0, 64, lo_open=True)
     # factor on the kNN scale of the seeded Gaussians: blobs as wide as the gaps between sparse
     # points render the scene fatter than it is, and the focal length shrinks to match (demo)
-    init_scale: float = 1.0
+    init_scale: float = _f(1.0, 0.0, 1000.0, lo_open=True)
     strategy: Literal["3dgs", "mcmc", "none"] = "3dgs"
-    densify_from: int = 200
-    densify_until: int = 2500  # the splats of the last restart (2000) densify too
-    densify_every: int = 100
-    grad_threshold_ndc: float = 0.0002  # 3DGS units: |d loss / d mean2d| per NDC unit
-    prune_opacity: float = 0.005
-    max_gaussians: int = 150000
-    opacity_reset_every: int = 0  # 0 = never
+    densify_from: int = _f(200, 0, MAX_STEPS)
+    densify_until: int = _f(2500, 0, MAX_STEPS)  # the splats of the last restart (2000) densify too
+    densify_every: int = _f(100, 0, MAX_STEPS, lo_open=True)
+    grad_threshold_ndc: float = _f(0.0002, 0.0, 1000.0, lo_open=True)  # 3DGS units: |d loss / d mean2d| per NDC unit
+    prune_opacity: float = _f(0.005, 0.0, 1.0, hi_open=True)
+    max_gaussians: int = _f(150000, 0, 10_000_000, lo_open=True)
+    opacity_reset_every: int = _f(0, 0, MAX_STEPS)  # 0 = never
     learn_background: bool = True  # a learned constant colour behind the splats
-    lr_means: float = 1.6e-4
-    hold_means_until: int = 0  # splat centres stay where they are (the SfM points) before this step
+    lr_means: float = _f(1.6e-4, 0.0, MAX_LR)
+    hold_means_until: int = _f(0, 0, MAX_STEPS)  # splat centres stay where they are (the SfM points) before this step
     # steps at which the splats start again from the SfM points (cameras, background, exposure kept):
     # splats grown on the input's camera errors lock part of them in; fresh ones let the cameras go on
     # (steps at or after optim.steps are ignored, as densify_until past the end is)
-    restart_at: list[int] = field(default_factory=lambda: [300, 600, 900, 1200, 1500, 2000])
-    lr_scales: float = 5e-3
-    lr_quats: float = 1e-3
-    lr_opacity: float = 5e-2
-    lr_sh0: float = 2.5e-3
-    lr_shN: float = 1.25e-4
+    restart_at: list[int] = _f(lo=1, hi=MAX_STEPS, factory=lambda: [300, 600, 900, 1200, 1500, 2000])
+    lr_scales: float = _f(5e-3, 0.0, MAX_LR)
+    lr_quats: float = _f(1e-3, 0.0, MAX_LR)
+    lr_opacity: float = _f(5e-2, 0.0, MAX_LR)
+    lr_sh0: float = _f(2.5e-3, 0.0, MAX_LR)
+    lr_shN: float = _f(1.25e-4, 0.0, MAX_LR)
 
     def _check(self, c: _Checker) -> None:
-        c.between("sh_degree", 0, 3)
-        c.greater("sh_every", 0)
-        c.open_interval("init_opacity", 0.0, 1.0)
-        c.greater("knn", 0)
-        c.greater("init_scale", 0.0)
-        c.at_least("densify_from", 0)
-        c.at_least("densify_until", 0)
-        c.greater("densify_every", 0)
         if self.densify_until < self.densify_from:
             c.fail(
                 "densify_until",
                 f"must be >= splats.densify_from ({self.densify_from}), got {self.densify_until}",
             )
-        c.greater("grad_threshold_ndc", 0.0)
-        c.between("prune_opacity", 0.0, 1.0, hi_open=True)
-        c.greater("max_gaussians", 0)
-        c.at_least("opacity_reset_every", 0)
-        c.at_least("hold_means_until", 0)
         prev = 0
         for i, step in enumerate(self.restart_at):
             if step <= prev:
-                c.fail(f"restart_at[{i}]", f"must be strictly increasing steps > 0, got {self.restart_at}")
+                c.fail(f"restart_at[{i}]", f"must be strictly increasing steps > 0, got {_short(self.restart_at)}")
             prev = step
-        for name in ("lr_means", "lr_scales", "lr_quats", "lr_opacity", "lr_sh0", "lr_shN"):
-            c.at_least(name, 0.0)
 
 
 @dataclass
@@ -171,57 +174,43 @@ class CamerasConfig:
     principal_point: bool = True
     tie_fx_fy: bool = False
     fixed_images: list[str] = field(default_factory=list)  # image names held fixed
-    fixed_cameras: list[int] = field(default_factory=list)  # COLMAP camera ids held fixed
-    warmup: int = 50  # splat-only steps before the cameras move (longer: the splats absorb the camera errors)
+    fixed_cameras: list[int] = _f(lo=1, hi=2**32 - 1, factory=list)  # COLMAP camera ids held fixed
+    warmup: int = _f(50, 0, MAX_STEPS)  # splat-only steps before the cameras move (longer: the splats absorb the camera errors)
     # a camera seen by one image only: its intrinsics wait this long (the poses do not), since
     # nothing but the splats holds such a focal length, and young splats let it drift with the depth
-    lone_camera_warmup: int = 300
-    lr_pose: float = 0.05  # Adam step; with condition=true, in pixels of point motion
-    lr_focal: float = 0.1
-    lr_pp: float = 0.3
-    intrinsics_momentum: float = 0.98  # Adam beta1 of the focal and principal-point steps
+    lone_camera_warmup: int = _f(300, 0, MAX_STEPS)
+    lr_pose: float = _f(0.05, 0.0, MAX_LR)  # Adam step; with condition=true, in pixels of point motion
+    lr_focal: float = _f(0.1, 0.0, MAX_LR)
+    lr_pp: float = _f(0.3, 0.0, MAX_LR)
+    intrinsics_momentum: float = _f(0.98, 0.0, 0.9999)  # Adam beta1 of the focal and principal-point steps
     condition: bool = True  # scale steps so a unit step moves points ~1 px for every parameter
-    lr_decay: float = 0.1  # final lr / initial lr (exponential schedule), all groups
+    lr_decay: float = _f(0.1, 0.0, 1.0, lo_open=True)  # final lr / initial lr (exponential schedule), all groups
     # block steps: every N steps after the warm-up (and once at the end), `polish_epochs` epochs
     # of camera-only steps with the splats held, so the cameras reach the optimum of the current
     # splats before the splats adapt to them again; 0 = never
-    polish_every: int = 0
-    polish_epochs: int = 3
+    polish_every: int = _f(0, 0, MAX_STEPS)
+    polish_epochs: int = _f(3, 1, 1000)
     polish_intrinsics: bool = True  # the focal length and principal point move in those epochs too
     # after the last step (and the last polish): Levenberg-Marquardt iterations on each image's
     # pose with the splats held (13 renders per iteration and image); 0 = none
-    lm_iterations: int = 2
+    lm_iterations: int = _f(2, 0, 1000)
     # after that: the poses (and focal lengths) re-adjusted to the model's own feature tracks, a
     # bundle adjustment with the points triangulated from the cameras and the principal points
     # held where the photometric fit put them (the tracks hardly pin those); none | poses | poses+focal.
     # When it moves the poses, the pose LM above is skipped: the adjustment would overwrite it
     final_ba: Literal["none", "poses", "poses+focal"] = "poses+focal"
-    final_ba_splat_steps: int = 300  # splat-only steps after it, cameras held, so the splats fit them
+    final_ba_splat_steps: int = _f(300, 0, MAX_STEPS)  # splat-only steps after it, cameras held, so the splats fit them
     # with poses+focal: a camera that one image alone sees (the others sharing theirs) takes its
     # principal point from the tracks too where they pin it to this 1-sigma (full-resolution px) or
     # better; the photos cannot tell it from a turn of that image. 0 = never
-    lone_pp_from_tracks: float = 1.0
+    lone_pp_from_tracks: float = _f(1.0, 0.0, 10000.0)
 
     def _check(self, c: _Checker) -> None:
         for i, name in enumerate(self.fixed_images):
             if not name:
                 c.fail(f"fixed_images[{i}]", "must be a non-empty image name")
         c.unique("fixed_images")
-        for i, cam in enumerate(self.fixed_cameras):
-            if cam < 1:
-                c.fail(f"fixed_cameras[{i}]", f"must be a COLMAP camera id >= 1, got {cam}")
         c.unique("fixed_cameras")
-        c.at_least("warmup", 0)
-        c.at_least("lone_camera_warmup", 0)
-        c.at_least("final_ba_splat_steps", 0)
-        c.at_least("lone_pp_from_tracks", 0.0)
-        c.between("intrinsics_momentum", 0.0, 0.9999)
-        for name in ("lr_pose", "lr_focal", "lr_pp"):
-            c.at_least(name, 0.0)
-        c.between("lr_decay", 0.0, 1.0, lo_open=True)
-        c.at_least("polish_every", 0)
-        c.at_least("polish_epochs", 1)
-        c.at_least("lm_iterations", 0)
 
     @property
     def any_refined(self) -> bool:
@@ -231,51 +220,43 @@ class CamerasConfig:
 
 @dataclass
 class OptimConfig:
-    steps: int = 3000
-    batch: int = 1
-    l1_weight: float = 0.8
-    ssim_weight: float = 0.2
+    steps: int = _f(3000, 0, MAX_STEPS, lo_open=True)
+    batch: int = _f(1, 0, 10000, lo_open=True)
+    l1_weight: float = _f(0.8, 0.0, 1000.0)
+    ssim_weight: float = _f(0.2, 0.0, 1.0)
     # pyramid factors relative to data.downscale (non-increasing); see the module docstring
-    coarse_to_fine: list[int] = field(default_factory=lambda: [2, 1])
+    coarse_to_fine: list[int] = _f(lo=1, hi=64, factory=lambda: [2, 1])
     # [] = equal parts of the steps; else the steps at which each next level starts
-    coarse_to_fine_switch: list[int] = field(default_factory=list)
+    coarse_to_fine_switch: list[int] = _f(lo=1, hi=MAX_STEPS, factory=list)
     exposure: bool = False  # per-image affine colour compensation
     mask_invalid: bool = False  # leave the undistorted photos' margins filled from outside the photo out of the loss
-    seed: int = 0
-    threads: int = 0  # 0 = all cores
+    seed: int = _f(0, 0, MAX_SEED)
+    threads: int = _f(0, 0, 1024)  # 0 = all cores
 
     def _check(self, c: _Checker) -> None:
-        c.greater("steps", 0)
-        c.greater("batch", 0)
-        c.at_least("l1_weight", 0.0)
-        c.between("ssim_weight", 0.0, 1.0)
         if self.l1_weight + self.ssim_weight <= 0:
             c.fail("l1_weight", "and optim.ssim_weight must not both be 0")
         if not self.coarse_to_fine:
             c.fail("coarse_to_fine", "must list at least one factor (use [1] for no pyramid)")
         for i, f in enumerate(self.coarse_to_fine):
-            if f < 1:
-                c.fail(f"coarse_to_fine[{i}]", f"must be >= 1, got {f}")
             if i and f > self.coarse_to_fine[i - 1]:
-                c.fail("coarse_to_fine", f"must be non-increasing (coarse to fine), got {self.coarse_to_fine}")
+                c.fail("coarse_to_fine", f"must be non-increasing (coarse to fine), got {_short(self.coarse_to_fine)}")
         sw = self.coarse_to_fine_switch
         if sw:
             if len(sw) != len(self.coarse_to_fine) - 1:
                 c.fail(
                     "coarse_to_fine_switch",
                     f"must give {len(self.coarse_to_fine) - 1} step(s), one per level after the first "
-                    f"of optim.coarse_to_fine {self.coarse_to_fine}, got {sw}",
+                    f"of optim.coarse_to_fine {_short(self.coarse_to_fine)}, got {_short(sw)}",
                 )
             prev = 0
             for i, s in enumerate(sw):
                 if not (prev < s < self.steps):
                     c.fail(
                         f"coarse_to_fine_switch[{i}]",
-                        f"must be strictly increasing steps in (0, optim.steps={self.steps}), got {sw}",
+                        f"must be strictly increasing steps in (0, optim.steps={self.steps}), got {_short(sw)}",
                     )
                 prev = s
-        c.at_least("seed", 0)
-        c.at_least("threads", 0)
 
     def pyramid_levels(self) -> list[tuple[int, int]]:
         """``[(start_step, factor), ...]`` in order; the first starts at step 0."""
@@ -297,26 +278,23 @@ class OptimConfig:
 
 @dataclass
 class RunConfig:
-    log_every: int = 50  # 0 = never
-    checkpoint_every: int = 500  # 0 = never
+    log_every: int = _f(50, 0, MAX_STEPS)  # 0 = never
+    checkpoint_every: int = _f(500, 0, MAX_STEPS)  # 0 = never
     quiet: bool = False
 
     def _check(self, c: _Checker) -> None:
-        c.at_least("log_every", 0)
-        c.at_least("checkpoint_every", 0)
+        pass
 
 
 @dataclass
 class RerunConfig:
     enabled: bool = True
-    every: int = 50
-    images: int = 3
-    image_max_px: int = 256
+    every: int = _f(50, 0, MAX_STEPS, lo_open=True)
+    images: int = _f(3, 0, 1000)
+    image_max_px: int = _f(256, 8, 16384)
 
     def _check(self, c: _Checker) -> None:
-        c.greater("every", 0)
-        c.at_least("images", 0)
-        c.at_least("image_max_px", 8)
+        pass
 
 
 @dataclass
@@ -333,6 +311,7 @@ class Config:
         _check_types(self, "", source)
         for f in dataclasses.fields(self):
             section = getattr(self, f.name)
+            check_ranges(section, f.name, source)
             section._check(_Checker(section, f.name, source))
         return self
 
@@ -355,10 +334,10 @@ class SceneSpec:
 
 @dataclass
 class NoiseSpec:
-    rot_deg: float = 0.0  # rotation noise, degrees
-    trans: float = 0.0  # translation noise, scene units
-    focal: float = 0.0  # relative focal noise (0.03 = 3 %)
-    pp: float = 0.0  # principal-point noise, pixels
+    rot_deg: float = _f(0.0, 0.0, 180.0)  # rotation noise, degrees
+    trans: float = _f(0.0, 0.0, 100.0)  # translation noise, scene units
+    focal: float = _f(0.0, 0.0, 0.5)  # relative focal noise (0.03 = 3 %)
+    pp: float = _f(0.0, 0.0, 10000.0)  # principal-point noise, pixels
     # the perturbed model's points: the input's as they are (they still agree with the unperturbed
     # cameras, and the splats start from them), or triangulated from the perturbed cameras, as a
     # model whose points came from its own cameras would have them
@@ -377,7 +356,7 @@ class ExperimentConfig:
     scenes: list[SceneSpec]
     out: str  # output folder (resolved like the scene paths)
     noise: list[NoiseSpec] = field(default_factory=lambda: [NoiseSpec()])
-    seeds: list[int] = field(default_factory=lambda: [0])
+    seeds: list[int] = _f(lo=0, hi=MAX_SEED, factory=lambda: [0])
     variants: list[VariantSpec] = field(default_factory=lambda: [VariantSpec("default")])
     base: str = DEFAULT_CONFIG_PATH  # run config the variants apply their overrides to
 
@@ -397,13 +376,10 @@ class ExperimentConfig:
         if not self.noise:
             c.fail("noise", "must list at least one noise level")
         for i, n in enumerate(self.noise):
-            for key in ("rot_deg", "trans", "focal", "pp"):
-                _Checker(n, f"noise[{i}]", source).at_least(key, 0.0)
+            check_ranges(n, f"noise[{i}]", source)
         if not self.seeds:
             c.fail("seeds", "must list at least one seed")
-        for i, s in enumerate(self.seeds):
-            if s < 0:
-                c.fail(f"seeds[{i}]", f"must be >= 0, got {s}")
+        check_ranges(self, "", source)
         c.unique("seeds")
         if not self.variants:
             c.fail("variants", "must list at least one variant")
@@ -480,7 +456,8 @@ def apply_overrides(cfg: Config, overrides: typing.Iterable[str]) -> Config:
     if isinstance(overrides, str):
         overrides = [overrides]
     for item in overrides:
-        cfg = _apply_one(cfg, item, f"--set {item}")
+        shown = item if not isinstance(item, str) or len(item) <= 200 else item[:197] + "..."
+        cfg = _apply_one(cfg, item, f"--set {shown}")
     return cfg
 
 
@@ -545,24 +522,99 @@ def _tname(value: Any) -> str:
     return {dict: "mapping", list: "list"}.get(type(value), type(value).__name__)
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxdict, _REPR.maxlist, _REPR.maxtuple, _REPR.maxset = 3, 4, 6, 6, 6
+_REPR.maxstring, _REPR.maxlong, _REPR.maxother = 40, 40, 40
+
+
 def _short(value: Any) -> str:
-    text = " ".join(repr(value).split())
+    """At most 40 characters saying what ``value`` is; bounded in time and memory whatever its
+    size (reprlib looks at a few elements of a few levels, never the whole)."""
+    text = " ".join(_REPR.repr(value).split())
     return text if len(text) <= 40 else text[:37] + "..."
+
+
+#: the largest config or experiment file read (a few KiB is what they are)
+MAX_CONFIG_BYTES = 1 << 20
+#: the deepest nesting of mappings and lists in a config (they need 3)
+MAX_YAML_DEPTH = 32
+
+
+class _Loader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` without aliases and with a bounded depth: an alias (``*name``, also
+    in a ``<<:`` merge) is refused before anything is expanded, so a few hundred bytes of nested
+    aliases (an alias bomb) cannot grow to gigabytes; the depth bound keeps the composer's
+    recursion short."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a config",
+                                              event.start_mark)
+        self._depth = getattr(self, "_depth", 0) + 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                raise yaml.composer.ComposerError(None, None, f"nested more than {MAX_YAML_DEPTH} levels deep",
+                                                  self.peek_event().start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+def _yaml_load(text: str) -> Any:
+    """``yaml.safe_load`` with `_Loader`. Raises yaml.YAMLError, or ValueError for a value Python
+    will not make (an integer of more than 4300 digits)."""
+    loader = _Loader(text)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
+def _yaml_problem(e: Exception) -> tuple[str, str]:
+    """(" at line L, column C" or "", the problem in one bounded line) of a YAML load error."""
+    mark = getattr(e, "problem_mark", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    if isinstance(e, ValueError) and "integer string conversion" in str(e):
+        return where, "a number of more than 4300 digits"
+    problem = " ".join(str(getattr(e, "problem", None) or e).split())
+    return where, problem if len(problem) <= 200 else problem[:197] + "..."
 
 
 def _read_yaml(source: str) -> Any:
     try:
-        with open(source, encoding="utf-8") as fh:
-            text = fh.read()
+        st = os.stat(source)
     except OSError as e:
         raise ConfigError(f"cannot read config file {source}: {e.strerror or e}", source=source) from None
+    if not stat.S_ISREG(st.st_mode):  # /dev/zero, a FIFO (whose open would wait), a folder
+        raise ConfigError(f"config file {source} is {_file_kind(st.st_mode)}, not a regular file", source=source)
     try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = getattr(e, "problem", None) or str(e)
+        with open(source, "rb") as fh:
+            data = fh.read(MAX_CONFIG_BYTES + 1)
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {source}: {e.strerror or e}", source=source) from None
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"config file {source} is larger than {MAX_CONFIG_BYTES >> 20} MiB "
+                          "(a config is a few KiB)", source=source)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"config file {source} is not UTF-8 text (byte {e.start})", source=source) from None
+    try:
+        return _yaml_load(text)
+    except (yaml.YAMLError, ValueError, RecursionError) as e:
+        where, problem = _yaml_problem(e)
         raise ConfigError(f"invalid YAML in {source}{where}: {problem}", source=source) from None
+
+
+def _file_kind(mode: int) -> str:
+    """What a file that is not a regular file is, in words."""
+    for test, what in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return what
+    return "not a regular file"
 
 
 def _hints(cls: type) -> dict[str, Any]:
@@ -574,8 +626,9 @@ def _dotted(prefix: str, key: str) -> str:
 
 
 def _unknown(key: Any, prefix: str, valid: typing.Iterable[str], source: str | None) -> ConfigError:
-    dotted = _dotted(prefix, str(key))
-    close = difflib.get_close_matches(str(key), list(valid), n=1)
+    key = str(key) if isinstance(key, str) and len(key) <= 60 else _short(key)
+    dotted = _dotted(prefix, key)
+    close = difflib.get_close_matches(key, list(valid), n=1)
     hint = f" (did you mean '{_dotted(prefix, close[0])}'?)" if close else ""
     return ConfigError(f"unknown config key '{dotted}'{_suffix(source)}{hint}", key=dotted, source=source)
 
@@ -736,24 +789,6 @@ class _Checker:
     def _v(self, key: str) -> Any:
         return getattr(self.obj, key)
 
-    def greater(self, key: str, lo: float) -> None:
-        if not self._v(key) > lo:
-            self.fail(key, f"must be > {lo}, got {self._v(key)}")
-
-    def at_least(self, key: str, lo: float) -> None:
-        if not self._v(key) >= lo:
-            self.fail(key, f"must be >= {lo}, got {self._v(key)}")
-
-    def between(self, key: str, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> None:
-        v = self._v(key)
-        ok = (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
-        if not ok:
-            lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
-            self.fail(key, f"must be in {lb}{lo}, {hi}{rb}, got {v}")
-
-    def open_interval(self, key: str, lo: float, hi: float) -> None:
-        self.between(key, lo, hi, lo_open=True, hi_open=True)
-
     def unique(self, key: str) -> None:
         self.unique_names(key, self._v(key))
 
@@ -761,8 +796,61 @@ class _Checker:
         seen = set()
         for v in values:
             if v in seen:
-                self.fail(key, f"lists {v!r} twice")
+                self.fail(key, f"lists {_short(v)} twice")
             seen.add(v)
+
+
+def _num(v: float) -> str:
+    """A range bound or a value as the docs write it (1e9, not 1000000000.0)."""
+    if isinstance(v, float) and abs(v) >= 1e6:
+        return f"{v:.0e}".replace("e+0", "e").replace("e+", "e")
+    text = str(v)
+    return text if len(text) <= 24 else text[:10] + "..." + text[-10:] + f" ({len(text)} digits)"
+
+
+def range_text(rng: tuple) -> str:
+    """``[lo, hi]``, ``(lo, hi]``... of a field's range (``>= lo`` with no upper bound)."""
+    lo, hi, lo_open, hi_open = rng
+    if hi is None:
+        return f"{'>' if lo_open else '>='} {_num(lo)}"
+    return f"{'(' if lo_open else '['}{_num(lo)}, {_num(hi)}{')' if hi_open else ']'}"
+
+
+def key_ranges(cls: type = None, prefix: str = "") -> dict[str, str]:
+    """Dotted key -> its range in words (``[1, 100]``), for every key of the run config (or of
+    dataclass ``cls``) that has one: the schema's ranges, for the docs and their tests."""
+    out: dict[str, str] = {}
+    for f in dataclasses.fields(cls or Config):
+        tp = _hints(cls or Config)[f.name]
+        if dataclasses.is_dataclass(tp):
+            out.update(key_ranges(tp, _dotted(prefix, f.name)))
+        elif "range" in f.metadata:
+            out[_dotted(prefix, f.name)] = range_text(f.metadata["range"])
+    return out
+
+
+def check_ranges(obj: Any, prefix: str, source: str | None) -> None:
+    """Check every field of dataclass ``obj`` (every element of a list field) against the range in
+    its metadata; raise `ConfigError` naming the key: ``config key 'optim.steps' must be > 0 and
+    <= 1000000, got 0``."""
+    for f in dataclasses.fields(obj):
+        rng = f.metadata.get("range")
+        if rng is None:
+            continue
+        value = getattr(obj, f.name)
+        items = [(f"{f.name}[{i}]", v) for i, v in enumerate(value)] if isinstance(value, list) else [(f.name, value)]
+        lo, hi, lo_open, hi_open = rng
+        for key, v in items:
+            ok = (lo is None or (v > lo if lo_open else v >= lo)) and (hi is None or (v < hi if hi_open else v <= hi))
+            if not ok:
+                parts = []
+                if lo is not None:
+                    parts.append(f"{'>' if lo_open else '>='} {_num(lo)}")
+                if hi is not None:
+                    parts.append(f"{'<' if hi_open else '<='} {_num(hi)}")
+                dotted = _dotted(prefix, key)
+                raise ConfigError(f"config key '{dotted}' must be {' and '.join(parts)}, got {_num(v)}"
+                                  f"{_suffix(source)}", key=dotted, source=source)
 
 
 def _apply_one(cfg: Config, item: str, where: str) -> Config:
@@ -771,9 +859,9 @@ def _apply_one(cfg: Config, item: str, where: str) -> Config:
     key, _, text = item.partition("=")
     key = key.strip()
     try:
-        value = yaml.safe_load(text) if text.strip() else None
-    except yaml.YAMLError as e:
-        problem = " ".join(str(getattr(e, "problem", None) or e).split())
+        value = _yaml_load(text) if text.strip() else None
+    except (yaml.YAMLError, ValueError, RecursionError) as e:
+        problem = _yaml_problem(e)[1]
         raise ConfigError(f"cannot parse the value of '{key}' ({problem}){_suffix(where)}", key=key, source=where) from None
     parts = key.split(".") if key else [""]
     if any(not p for p in parts):
