@@ -14,9 +14,13 @@ Bad input gives one line on stderr naming the file and the problem, and exit sta
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
+import io
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import sys
@@ -25,9 +29,14 @@ import time
 from pathlib import Path
 from typing import Optional, Sequence
 
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX: no folder locks
+    fcntl = None
+
 from .atomic import temp_dir
 from .environment import describe
-from .errors import InputError
+from .errors import DiskFullError, InputError, not_a_regular_file
 
 SUBCOMMANDS = ("perturb", "eval", "experiment", "view")
 
@@ -78,19 +87,45 @@ def checkpoint_path(out: Path) -> Path:
     return out.with_name(out.name + ".checkpoint.pt")
 
 
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
+def _free_bytes(folder: Path) -> Optional[int]:
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return None
+
+
 def _save_checkpoint(path: Path, refiner, cfg_dict: dict) -> None:
+    """Write the checkpoint to ``path`` atomically: in full to ``path.tmp``, then renamed over the
+    last one. Where it does not fit, the partial ``.tmp`` goes, the last good checkpoint stays and
+    `DiskFullError` says how big it is."""
     import torch
 
+    buf = io.BytesIO()  # serialised first: its size is known, and a full disk shows as OSError
+    torch.save({"config": cfg_dict, "refiner": refiner.resume_state()}, buf)
+    data = buf.getbuffer()
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"config": cfg_dict, "refiner": refiner.state_dict()}, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if e.errno in _NO_SPACE:
+            raise DiskFullError(path, "the checkpoint", len(data), _free_bytes(path.parent)) from None
+        raise
 
 
 def _load_checkpoint(path: Path, cfg_dict: dict) -> dict:
     import torch
 
-    if not path.is_file():
-        raise InputError(path, "no checkpoint to resume from")
+    why = not_a_regular_file(path)
+    if why is not None:
+        raise InputError(path, "no checkpoint to resume from" if why == "does not exist" else why)
     try:
         ck = torch.load(path, weights_only=True)  # never unpickles arbitrary objects
     except Exception as e:
@@ -101,8 +136,26 @@ def _load_checkpoint(path: Path, cfg_dict: dict) -> dict:
     return ck["refiner"]
 
 
-def _check_out(out: Path) -> Path:
-    """Fail early on an --out that holds something already or cannot be made/written (creates nothing)."""
+def _check_out(out: Path, inputs: Sequence[tuple[str, Path]] = ()) -> Path:
+    """Fail early on an --out that holds something already or cannot be made/written, that is the
+    current folder or one above it, or that lies inside one of ``inputs`` ((what, folder): the
+    model and images folders); creates nothing."""
+    out_abs = Path(os.path.abspath(out))
+    try:
+        cwd = Path.cwd()
+    except OSError:
+        cwd = None
+    if out_abs.parent == out_abs or (cwd is not None and (out_abs == cwd or out_abs in cwd.parents)):
+        raise InputError(out, "is the current folder (or one above it); name a new folder for the output, "
+                              "e.g. --out ./refined")
+    if out.is_symlink():
+        raise InputError(out, "is a symbolic link; name the folder itself, or a new one")
+    out_real = Path(os.path.realpath(out))
+    for what, folder in inputs:
+        real = Path(os.path.realpath(folder))
+        if out_real == real or real in out_real.parents:
+            raise InputError(out, f"lies inside the input {what} {folder}; the input is never written: "
+                                  "choose an --out outside it")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InputError(out, "already exists and is not empty (it holds a run, or something else); "
                               "choose another --out")
@@ -126,15 +179,93 @@ def _missing_parents(out: Path) -> list[Path]:
 
 def _staging(out: Path) -> tuple[Path, list[Path]]:
     """A temporary folder beside --out (the finished run is renamed into place) and the parent
-    folders made for it, outermost first, so that a failed run can remove them again."""
+    folders made for it, outermost first, so that a failed run can remove them again.
+
+    The folder is ``.OUT.<pid>-<start>.<random>.partial``: the pid and start time (Linux) of the
+    process writing it. Under a lock on the parent folder, staging folders of this --out whose
+    process is gone (SIGKILL, a crash) are removed, with a half-written checkpoint, and one whose
+    process still runs stops this run: two runs never write one --out at once."""
     made = _missing_parents(out)
     try:
         for d in made:
             d.mkdir()
-        return temp_dir(out.resolve().parent, f".{out.name}.", ".partial"), made
+        parent = out.resolve().parent
+        with _folder_lock(parent):
+            _clear_stale(out, parent)
+            pid = os.getpid()
+            return temp_dir(parent, f".{out.resolve().name}.{pid}-{_proc_start(pid)}.", ".partial"), made
+    except InputError:
+        _discard(None, made)
+        raise
     except OSError as e:
         _discard(None, made)
+        if e.errno in _NO_SPACE:
+            raise DiskFullError(out, "the staging folder", None, _free_bytes(out.resolve().parent)) from None
         raise InputError(out, f"cannot write there ({e.strerror})") from None
+
+
+@contextlib.contextmanager
+def _folder_lock(folder: Path):
+    """An exclusive flock on ``folder`` (released when the block ends or the process dies)."""
+    if fcntl is None:
+        yield
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _proc_start(pid: int) -> int:
+    """The start time of process ``pid`` (clock ticks since boot, /proc), or 0 where unknown."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_bytes().rsplit(b")", 1)[1].split()
+        return int(fields[19])
+    except (OSError, IndexError, ValueError):
+        return 0
+
+
+def _process_alive(pid: int, start: int) -> bool:
+    """Whether process ``pid`` runs and is the one that started at ``start`` (not a later process
+    given the same pid; 0: unknown, the pid decides). A zombie is dead."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # it exists, run by another user
+    except OSError:
+        return True
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_bytes().rsplit(b")", 1)[1].split()
+        if fields[0] == b"Z":
+            return False
+        now = int(fields[19])
+    except (OSError, IndexError, ValueError):
+        return True
+    return not (start and now != start)
+
+
+def _clear_stale(out: Path, parent: Path) -> None:
+    """Remove the staging folders of --out whose process is gone, and a half-written checkpoint;
+    raise InputError if another live process writes this --out."""
+    pattern = re.compile(r"^\." + re.escape(out.resolve().name) + r"\.(\d+)-(\d+)\.[^.]+\.partial$")
+    live = []
+    for entry in os.scandir(parent):
+        m = pattern.match(entry.name)
+        if m is None or not entry.is_dir(follow_symlinks=False):
+            continue
+        if _process_alive(int(m[1]), int(m[2])):
+            live.append(int(m[1]))
+        else:
+            shutil.rmtree(entry.path, ignore_errors=True)
+    if live:
+        raise InputError(out, f"another run (pid {live[0]}) is writing this output folder now; wait for it "
+                              "to end or choose another --out")
+    ckpt = checkpoint_path(out.resolve())
+    ckpt.with_name(ckpt.name + ".tmp").unlink(missing_ok=True)  # nobody writes it: a killed run's
 
 
 def _discard(stage: Optional[Path], made: list[Path]) -> None:
@@ -149,9 +280,15 @@ def _discard(stage: Optional[Path], made: list[Path]) -> None:
 
 
 def _publish(stage: Path, out: Path) -> None:
-    if out.exists():
-        out.rmdir()  # empty (checked): os.replace needs it gone or empty
-    os.replace(stage, out)
+    try:
+        if out.exists():
+            out.rmdir()  # empty (checked): os.replace needs it gone or empty
+        os.replace(stage, out)
+    except OSError as e:
+        if e.errno in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
+            raise InputError(out, "was filled by something else while this run worked; this run's output "
+                                  "was discarded") from None
+        raise
 
 
 def _write_json(path: Path, obj) -> None:
@@ -190,8 +327,9 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
     from .scene import Scene, load_model, write_refined_model
 
     t_start = time.perf_counter()
-    _check_out(out)
+    _check_out(out, [("model folder", Path(model)), ("images folder", Path(images))])
     scene = Scene.load(model, images, downscale=cfg.data.downscale, cache_bytes=cfg.data.cache_mb << 20)
+    scene.check_refinable()
     refiner = None
 
     def on_signal(signum, _frame):  # before the loop runs there is nothing to save: stop now, cleaning up
@@ -235,10 +373,27 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
                 logger.close()
         if logger is not None:
             result.report["time_s"]["logging"] = logger.time_s
-        write_refined_model(scene, result.viewmats, result.intrinsics, stage / "sparse" / "0",
-                            fmt=scene.model_format)
-        save_ply(result.splats, stage / "splats.ply")
-        dump_yaml(cfg, stage / "config.yaml")
+
+        def stop_point():  # a SIGINT/SIGTERM while the outputs are written stops before the next one
+            if refiner.stop_requested:
+                _save_checkpoint(ckpt, refiner, cfg_dict)  # the end of the steps: --resume writes them
+                raise Interrupted("stopped while writing the outputs")
+
+        needed = _output_bytes(scene, result.splats)
+        try:
+            _reserve(stage, needed)
+            stop_point()
+            write_refined_model(scene, result.viewmats, result.intrinsics, stage / "sparse" / "0",
+                                fmt=scene.model_format)
+            _read_back(stage / "sparse" / "0", scene, needed, out)
+            stop_point()
+            save_ply(result.splats, stage / "splats.ply")
+            dump_yaml(cfg, stage / "config.yaml")
+        except OSError as e:
+            if e.errno in _NO_SPACE:
+                raise DiskFullError(out, "the outputs", needed, _free_bytes(stage)) from None
+            raise
+        stop_point()
         report = result.report
         report["input"] = {"model": str(model), "images": str(images), "format": scene.model_format,
                            "num_images": len(scene), "num_cameras": len(scene.cameras)}
@@ -257,7 +412,13 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
         # ru_maxrss: kilobytes on Linux, bytes on macOS
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         report["peak_memory_mb"] = rss / (1 << 20 if sys.platform == "darwin" else 1 << 10)
-        _write_json(stage / "report.json", report)
+        try:
+            _write_json(stage / "report.json", report)
+        except OSError as e:
+            if e.errno in _NO_SPACE:
+                raise DiskFullError(out, "the outputs", needed, _free_bytes(stage)) from None
+            raise
+        stop_point()
         _publish(stage, out)
         ckpt.unlink(missing_ok=True)
     except BaseException:
@@ -267,6 +428,60 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return report
+
+
+def _output_bytes(scene, splats) -> int:
+    """About how many bytes the outputs take: the model as big as the input's (the same records;
+    text a tenth more for the numbers' lengths), the PLY exactly, 64 KiB for report and config."""
+    from .gaussians import ply_field_names
+    from .scene import _MODEL_FILE_NAMES
+
+    model = 0
+    if scene.model_path is not None:
+        for name in _MODEL_FILE_NAMES:
+            f = Path(scene.model_path) / name
+            if name.endswith(scene.model_format) and f.is_file():
+                model += f.stat().st_size
+    if scene.model_format == "txt":
+        model = int(model * 1.1)
+    ply = 4 * len(splats) * len(ply_field_names(splats.sh_degree)) + 4096
+    return model + ply + (64 << 10)
+
+
+def _reserve(folder: Path, nbytes: int) -> None:
+    """Fail now, writing nothing, if ``nbytes`` do not fit where ``folder`` is: they are allocated
+    (posix_fallocate) and given back. Where the file system cannot tell, the writes will."""
+    if not hasattr(os, "posix_fallocate"):
+        return
+    probe = folder / ".space-check"
+    fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        os.posix_fallocate(fd, 0, max(1, nbytes))
+    except OSError as e:
+        if e.errno in _NO_SPACE:
+            raise
+    finally:
+        os.close(fd)
+        probe.unlink()
+
+
+def _read_back(folder: Path, scene, needed: int, out: Path) -> None:
+    """Check the written model (pycolmap's writers do not report a failed write: on a full disk
+    they leave short files): it must read back with as many cameras, images and points."""
+    from .scene import _precheck
+
+    rec = scene.reconstruction
+    try:
+        raw = _precheck(folder, scene.model_format)
+        ok = (len(raw.cameras), len(raw.images), len(raw.point_ids)) == (
+            rec.num_cameras(), rec.num_images(), rec.num_points3D())
+    except InputError:
+        ok = False
+    if not ok:
+        free = _free_bytes(folder)
+        if free is not None and free < needed:
+            raise DiskFullError(out, "the refined model", needed, free)
+        raise InputError(out, "the refined model did not read back as written (a disk or file system error?)")
 
 
 def _summary(errors: dict) -> dict:
@@ -316,7 +531,7 @@ def main_refine(argv: Sequence[str]) -> int:
         if a.demo:
             from .demo import make_demo
 
-            out = Path(a.out or "out/demo")
+            out = Path(os.path.normpath(a.out or "out/demo"))
             _check_out(out)
             import hashlib
 
@@ -334,7 +549,9 @@ def main_refine(argv: Sequence[str]) -> int:
         else:
             if not a.model or not a.images or not a.out:
                 p.error("MODEL, --images and --out are required (or --demo)")
-            model, images, out = Path(a.model), Path(a.images), Path(a.out)
+            # normpath: "runs/x/" and "runs/./x" are the folder "runs/x" (its staging folder and
+            # checkpoint are named after it)
+            model, images, out = Path(a.model), Path(a.images), Path(os.path.normpath(a.out))
         if a.seed is not None:
             overrides.append(f"optim.seed={a.seed}")
         if a.threads is not None:
@@ -398,7 +615,8 @@ def main_perturb(argv: Sequence[str]) -> int:
     try:
         rec, fmt = load_model(a.model)
         noise = NoiseSpec(rot_deg=a.rot_deg, trans=a.trans, focal=a.focal, pp=a.pp, points=a.points)
-        write_model(perturbed_model(rec, noise, a.seed), Path(a.out), fmt)
+        write_model(perturbed_model(rec, noise, a.seed), Path(os.path.normpath(a.out)), fmt,
+                    inputs=[("model folder", Path(a.model))])
         return 0
     except InputError as e:
         if a.debug:
@@ -407,9 +625,9 @@ def main_perturb(argv: Sequence[str]) -> int:
         return 2
 
 
-def write_model(rec, out: Path, fmt: str) -> None:
-    """Write a reconstruction atomically into an empty or new folder."""
-    _check_out(out)
+def write_model(rec, out: Path, fmt: str, inputs: Sequence[tuple[str, Path]] = ()) -> None:
+    """Write a reconstruction atomically into an empty or new folder (not inside ``inputs``)."""
+    _check_out(out, inputs)
     stage, made = _staging(out)
     try:
         (rec.write_binary if fmt == "bin" else rec.write_text)(str(stage))

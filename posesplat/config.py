@@ -46,7 +46,7 @@ from typing import Any, Literal
 
 import yaml
 
-from .errors import InputError
+from .errors import InputError, file_kind
 
 __all__ = [
     "ConfigError",
@@ -587,7 +587,7 @@ def _read_yaml(source: str) -> Any:
     except OSError as e:
         raise ConfigError(f"cannot read config file {source}: {e.strerror or e}", source=source) from None
     if not stat.S_ISREG(st.st_mode):  # /dev/zero, a FIFO (whose open would wait), a folder
-        raise ConfigError(f"config file {source} is {_file_kind(st.st_mode)}, not a regular file", source=source)
+        raise ConfigError(f"config file {source} is {file_kind(st.st_mode)}, not a regular file", source=source)
     try:
         with open(source, "rb") as fh:
             data = fh.read(MAX_CONFIG_BYTES + 1)
@@ -605,16 +605,6 @@ def _read_yaml(source: str) -> Any:
     except (yaml.YAMLError, ValueError, RecursionError) as e:
         where, problem = _yaml_problem(e)
         raise ConfigError(f"invalid YAML in {source}{where}: {problem}", source=source) from None
-
-
-def _file_kind(mode: int) -> str:
-    """What a file that is not a regular file is, in words."""
-    for test, what in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
-                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
-                       (stat.S_ISSOCK, "a socket")):
-        if test(mode):
-            return what
-    return "not a regular file"
 
 
 def _hints(cls: type) -> dict[str, Any]:

@@ -7,6 +7,7 @@ densify -> log -> RefineResult (refined cameras in the input's frame and scale, 
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import time
@@ -20,6 +21,7 @@ import torch.nn.functional as F
 
 from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
 from .config import Config
+from .gauge import camera_similarity
 from .gaussians import Densifier, MCMCDensifier, Splats, active_sh_degree
 from .lm import levenberg_marquardt
 from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale, umeyama,
@@ -198,6 +200,8 @@ class Refiner:
         self.elapsed = 0.0
         self.order: list[int] = []
         self._stop = False
+        self._end_state: Optional[dict] = None  # the state at the end of the steps (run() with a checkpoint)
+        self._checkpoint: Optional[Callable] = None
         self.skipped: list[dict] = []
         self.history: list[dict] = []
         self.warmup_eval: Optional[dict] = None
@@ -472,6 +476,7 @@ class Refiner:
                 r = img - target
                 return (r if weights is None else r * weights[0]).reshape(-1)
 
+            self._check_stop("in the pose LM")
             x, before, after = levenberg_marquardt(residual, x0, iterations=self.cfg.cameras.lm_iterations)
             cams.pose_delta[index] = x
             self.lm_costs.append((before, after))
@@ -531,7 +536,10 @@ class Refiner:
 
         ``checkpoint(refiner)`` is called every ``run.checkpoint_every`` steps and when
         ``request_stop()`` was called (e.g. by a signal handler); a stop then raises
-        :class:`Interrupted` after the checkpoint is written.
+        :class:`Interrupted` after the checkpoint is written. After the steps (polish, pose LM,
+        final adjustment, splat fit, evaluation) a stop is honoured between the phases and between
+        the images or steps of one; its checkpoint is the state at the end of the steps
+        (:meth:`resume_state`), from which a resumed run does those phases again.
         """
         cfg = self.cfg
         n = len(self.scene)
@@ -560,6 +568,11 @@ class Refiner:
                 checkpoint(self)
             if self._stop:
                 raise Interrupted(f"stopped at step {self.step} of {cfg.optim.steps}")
+        # a stop from here on checkpoints the end of the steps (the phases below change the state;
+        # --resume does them again from there)
+        self._end_state = copy.deepcopy(self.state_dict()) if checkpoint is not None else None
+        self._checkpoint = checkpoint
+        self._check_stop("after the steps")
         if self.warmup_eval is None:
             self.warmup_eval = self.evaluate(refined=False)
         if self._polish_due(self.step):
@@ -569,14 +582,17 @@ class Refiner:
         if cfg.cameras.lm_iterations and cfg.cameras.poses and self.step >= cfg.cameras.warmup and not ba_poses:
             self.lm_poses()
             self.elapsed = time.perf_counter() - t0
+        self._check_stop("after the pose LM")
         if ba_poses or ba_focal:
             t_ba = time.perf_counter()
             self.adjust_to_tracks(poses=ba_poses, focal=ba_focal)
             self.ba_s += time.perf_counter() - t_ba
+            self._check_stop("in the final adjustment")
             if "skipped" not in self.ba_report:
                 self.reundistort()
                 self.fit_splats(cfg.cameras.final_ba_splat_steps)
             self.elapsed = time.perf_counter() - t0
+        self._check_stop("after the final adjustment")
         return self.finish(self.elapsed)
 
     def _final_ba_moves(self) -> tuple[bool, bool]:
@@ -623,7 +639,7 @@ class Refiner:
             self.ba_report.update(poses=False, focal=False, skipped="the adjustment gave non-finite cameras")
             return
         if not fixed_images:  # else those images hold the frame already
-            sim = umeyama(_centres(V).numpy(), _centres(V0).numpy())
+            sim = camera_similarity(V, V0)  # umeyama on the centres (2 images: their axes too)
             V = _apply_sim3(V, float(sim.scale), torch.as_tensor(sim.rotation), torch.as_tensor(sim.translation))
         K0 = cams.camera_intrinsics()
         if poses:
@@ -658,6 +674,7 @@ class Refiner:
         t0 = time.perf_counter()
         last = self.cfg.optim.steps - 1
         for k in range(steps):
+            self._check_stop("in the splat fit after the final adjustment")
             if not self.order:
                 self.order = torch.randperm(len(self.scene), generator=self.gen).tolist()
             self.train_step(last, self.order.pop(), splats_only=True)
@@ -668,8 +685,26 @@ class Refiner:
         self.ba_splats_s += time.perf_counter() - t0
 
     def request_stop(self) -> None:
-        """Ask the loop to write a checkpoint and stop after the current step (signal-safe)."""
+        """Ask the loop to write a checkpoint and stop after the current step (signal-safe); after
+        the steps, at the next phase, image or step of a phase."""
         self._stop = True
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop
+
+    def _check_stop(self, where: str) -> None:
+        """After the steps: on a stop, checkpoint (the end of the steps) and raise Interrupted."""
+        if self._stop:
+            if self._checkpoint is not None:
+                self._checkpoint(self)
+            raise Interrupted(f"stopped {where}, after all {self.cfg.optim.steps} steps")
+
+    def resume_state(self) -> dict:
+        """The state a checkpoint holds now: :meth:`state_dict` during the steps; after them (once
+        :meth:`run` ended its loop) the state at the end of the steps, which the phases after
+        them change but --resume does again."""
+        return self._end_state if self._end_state is not None else self.state_dict()
 
     # --- checkpoints -------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -736,7 +771,7 @@ class Refiner:
         V0 = self.cams.viewmats0
         V1 = self.cams.viewmats()
         # remove the similarity gauge: align the refined centres onto the input's
-        sim = umeyama(_centres(V1).numpy(), _centres(V0).numpy())
+        sim = camera_similarity(V1, V0)  # umeyama on the centres (2 images: their axes too)
         s, R, t = float(sim.scale), torch.as_tensor(sim.rotation), torch.as_tensor(sim.translation)
         V = _apply_sim3(V1, s, R, t)
         _transform_splats(self.splats, s, R, t)

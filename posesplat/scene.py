@@ -48,7 +48,7 @@ import pycolmap
 import torch
 
 from .atomic import temp_dir
-from .errors import InputError
+from .errors import InputError, not_a_regular_file
 
 __all__ = [
     "SUPPORTED_MODELS",
@@ -549,6 +549,12 @@ def detect_format(path: str | os.PathLike) -> str:
     if not path.is_dir():
         raise InputError(path, "is not a folder (expected a COLMAP model folder such as sparse/0)")
     for fmt in ("bin", "txt"):
+        for n in _MODEL_FILES + _RIG_FILES:  # a FIFO or a folder is no model file (and is never opened)
+            f = path / f"{n}{_EXT[fmt]}"
+            why = not_a_regular_file(f) if os.path.lexists(f) else None
+            if why is not None:
+                raise InputError(f, why)
+    for fmt in ("bin", "txt"):
         if all((path / f"{n}{_EXT[fmt]}").is_file() for n in _MODEL_FILES):
             return fmt
     for fmt in ("bin", "txt"):
@@ -895,6 +901,55 @@ class _LRUCache:
             self.nbytes = 0
 
 
+#: the longest image name taken (bytes of UTF-8), and the longest part of it between slashes
+MAX_IMAGE_NAME_BYTES, MAX_NAME_PART_BYTES = 1024, 255
+
+
+def _clip(text: str, n: int = 60) -> str:
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _bad_image_name(name: str) -> str | None:
+    """Why an image name is refused (None if it is fine): it must be a relative path that stays
+    inside the images folder (no ``..`` part, not absolute), without control characters, at most
+    `MAX_IMAGE_NAME_BYTES` bytes. Symlinks inside the images folder are followed wherever they
+    point: the name is checked, not the file it leads to."""
+    if any(ord(ch) < 32 or ord(ch) == 127 for ch in name):
+        return "holds a control character"
+    size = len(name.encode("utf-8", "surrogateescape"))
+    if size > MAX_IMAGE_NAME_BYTES:
+        return f"is longer than {MAX_IMAGE_NAME_BYTES} bytes ({size})"
+    if name.startswith("/") or os.path.isabs(name):
+        return "is an absolute path (names must be relative to the images folder)"
+    parts = name.replace("\\", "/").split("/")
+    if ".." in parts:
+        return "leads out of the images folder ('..'); names must stay inside it"
+    if any(len(p.encode("utf-8", "surrogateescape")) > MAX_NAME_PART_BYTES for p in parts):
+        return f"has a part longer than {MAX_NAME_PART_BYTES} bytes"
+    return None
+
+
+def _size_mismatch(size: tuple[int, int], cam: "CameraInfo", downscale: float) -> str:
+    """The message for a photo whose size is not its camera's; it says so when the two differ by
+    one factor on both sides (photos downscaled, or a model made on downscaled photos)."""
+    (w, h), (W, H) = size, (cam.width, cam.height)
+    msg = f"is {w}x{h} pixels but its camera {cam.camera_id} in the model is {W}x{H}"
+    smaller = W > w  # the photos smaller than the camera
+    (bw, bh), (sw, sh) = ((W, H), (w, h)) if smaller else ((w, h), (W, H))
+    if min(sw, sh) <= 0 or bw <= sw:
+        return msg
+    k = bw / sw
+    if k < 1.2 or abs(bh / k - sh) >= 1:  # no factor, or not one factor on both sides
+        return msg
+    kr = round(k)
+    factor = str(kr) if abs(bw / kr - sw) < 1 and abs(bh / kr - sh) < 1 else f"{k:.3g}"
+    if smaller:
+        return (msg + f": the photos are {factor}x smaller than the model's camera (downscaled photos?); give the "
+                f"photos at the model's size, posesplat downscales them itself (data.downscale, now {downscale:g})")
+    return (msg + f": the photos are {factor}x larger than the model's camera (a model made on downscaled "
+            "photos?); give the photos the model was made on, or a model of these photos")
+
+
 def _read_image_file(path: Path) -> np.ndarray:
     """BGR(A) image as read by OpenCV, EXIF orientation ignored (as COLMAP does)."""
     try:
@@ -992,9 +1047,15 @@ class Scene:
         for iid in sorted(reconstruction.reg_image_ids()):
             img = reconstruction.image(iid)
             T = torch.from_numpy(image_pose(reconstruction, iid))
+            why = _bad_image_name(img.name)
+            if why is not None:
+                raise InputError(self._file("images"), f"image {iid} has the name {_clip(img.name)!r}, which {why}")
             path = self.images_dir / img.name
-            if check_images and not path.is_file():
+            why = not_a_regular_file(path) if check_images else None
+            if why == "does not exist":
                 raise InputError(path, f"image {iid} of the model is missing from the images folder")
+            if why is not None:
+                raise InputError(path, f"image {iid} of the model {why.replace('regular file', 'image file')}")
             self.images.append(ImageInfo(len(self.images), iid, img.name, img.camera_id, T, path))
         self._index_of = {im.image_id: im.index for im in self.images}
         self._cache = _LRUCache(cache_bytes)
@@ -1025,8 +1086,31 @@ class Scene:
             cam = self.cameras[info.camera_id]
             w, h = _image_size(info.path)
             if (w, h) != (cam.width, cam.height):
-                raise InputError(info.path, f"is {w}x{h} pixels but its camera {cam.camera_id} in the model is "
-                                 f"{cam.width}x{cam.height}")
+                raise InputError(info.path, _size_mismatch((w, h), cam, self.downscale))
+
+    def check_refinable(self) -> None:
+        """Raise InputError (naming the model file) for a model a refinement cannot run on: fewer
+        than 2 registered images (one photo cannot tell the cameras from the splats), an image
+        whose observed 3D points all lie behind its camera (a broken pose or broken points), or no
+        image observing a point in front of it (nothing fixes the step sizes of the cameras)."""
+        f_img, f_pts = self._file("images"), self._file("points3D")
+        if len(self.images) < 2:
+            raise InputError(f_img, f"has {len(self.images)} registered image(s): a refinement needs at least 2")
+        obs = all_observations(self.reconstruction, [im.image_id for im in self.images])
+        seen = 0
+        for info in self.images:
+            xyz = obs[info.image_id][0]
+            if not len(xyz):
+                continue
+            T = info.viewmat.numpy()
+            z = xyz @ T[2, :3] + T[2, 3]
+            if not np.any(z > 0):
+                raise InputError(f_img, f"image {info.image_id} ({_clip(info.name)}): all {len(xyz)} 3D points "
+                                 "it observes lie behind its camera (a broken pose, or broken points in "
+                                 f"{f_pts.name})")
+            seen += 1
+        if not seen:
+            raise InputError(f_pts, "no image observes any of its 3D points (the tracks are empty)")
 
     def _file(self, name: str) -> Path:
         base = self.model_path if self.model_path is not None else Path("<model>")
@@ -1123,8 +1207,7 @@ class Scene:
         img = _read_image_file(info.path)
         h, w = img.shape[:2]
         if (w, h) != (cam.width, cam.height):
-            raise InputError(info.path, f"is {w}x{h} pixels but its camera {cam.camera_id} in the model is "
-                             f"{cam.width}x{cam.height}")
+            raise InputError(info.path, _size_mismatch((w, h), cam, self.downscale))
         scale = 65535.0 if img.dtype == np.uint16 else 255.0 if img.dtype == np.uint8 else 1.0
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
