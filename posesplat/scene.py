@@ -369,11 +369,22 @@ def _floats(path, lineno, tokens, what) -> np.ndarray:
         raise InputError(path, f"line {lineno}: {what} is not a number") from None
 
 
-def _int(path, lineno, token, what) -> int:
+U32, U64 = 2**32 - 1, 2**64 - 1  # the largest COLMAP id of 32 and 64 bits (ids are unsigned)
+#: the largest camera width or height taken, in pixels
+MAX_IMAGE_SIDE = 1_000_000
+
+
+def _int(path, lineno, token, what, lo: int | None = 0, hi: int | None = U32) -> int:
+    """An integer token in ``[lo, hi]`` (default: a 32-bit COLMAP id)."""
     try:
-        return int(token)
+        v = int(token)
     except ValueError:
-        raise InputError(path, f"line {lineno}: {what} {token!r} is not an integer") from None
+        shown = token if len(token) <= 30 else token[:27] + "..."
+        raise InputError(path, f"line {lineno}: {what} {shown!r} is not an integer") from None
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        shown = str(v) if len(token) <= 30 else token[:27] + "..."
+        raise InputError(path, f"line {lineno}: {what} {shown} is out of range [{lo}, {hi}]")
+    return v
 
 
 def _read_cameras_txt(path: Path, raw: _RawModel) -> None:
@@ -387,8 +398,8 @@ def _read_cameras_txt(path: Path, raw: _RawModel) -> None:
         name = tok[1]
         if name not in _MODEL_NUM_PARAMS:
             raise InputError(path, f"line {lineno}: camera {cid} has an unknown camera model {name!r}")
-        w = _int(path, lineno, tok[2], "width")
-        h = _int(path, lineno, tok[3], "height")
+        w = _int(path, lineno, tok[2], "width", hi=None)
+        h = _int(path, lineno, tok[3], "height", hi=None)
         need = _MODEL_NUM_PARAMS[name]
         if len(tok) - 4 != need:
             raise InputError(
@@ -424,9 +435,11 @@ def _read_images_txt(path: Path, raw: _RawModel) -> None:
             raise InputError(path, f"line {plineno}: the 2D points of image {iid} are not X Y POINT3D_ID triples")
         vals = ptok[2::3]
         try:
-            pids = np.array([int(v) for v in vals], dtype=np.int64)
-        except ValueError:
-            raise InputError(path, f"line {plineno}: a POINT3D_ID of image {iid} is not an integer") from None
+            pids = np.array([int(v) for v in vals], dtype=np.int64)  # -1: no point
+            if len(pids) and int(pids.min()) < -1:
+                raise ValueError
+        except (ValueError, OverflowError):
+            raise InputError(path, f"line {plineno}: a POINT3D_ID of image {iid} is not an integer id (or -1)") from None
         xy = _floats(path, plineno, ptok[0::3] + ptok[1::3], "a 2D point coordinate")
         _check_finite(path, xy, f"the 2D points of image {iid}", line=plineno)
         pids_u = np.where(pids < 0, np.iinfo(np.uint64).max, pids).astype(np.uint64) if len(pids) else pids.astype(np.uint64)
@@ -445,11 +458,11 @@ def _read_points_txt(path: Path, raw: _RawModel) -> None:
             raise InputError(
                 path, f"line {lineno}: expected POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID, POINT2D_IDX)"
             )
-        pid = _int(path, lineno, tok[0], "point id")
+        pid = _int(path, lineno, tok[0], "point id", hi=U64 - 1)
         xyz = _floats(path, lineno, tok[1:4], "a point coordinate")
         _check_finite(path, xyz, f"the position of point {pid}", line=lineno)
         for t in tok[4:7]:
-            c = _int(path, lineno, t, "a colour value")
+            c = _int(path, lineno, t, "a colour value", lo=None, hi=None)
             if not 0 <= c <= 255:
                 raise InputError(path, f"line {lineno}: colour value {c} of point {pid} is not in 0..255")
         _floats(path, lineno, tok[7:8], "the error")
@@ -476,7 +489,7 @@ def _read_rigs_txt(path: Path, raw: _RawModel) -> None:
         if len(tok) < 2:
             raise InputError(path, f"line {lineno}: expected RIG_ID NUM_SENSORS ...")
         rid = _int(path, lineno, tok[0], "rig id")
-        ns = _int(path, lineno, tok[1], "sensor count")
+        ns = _int(path, lineno, tok[1], "sensor count", hi=1000)
         k, sensors = 2, []
         try:
             if ns > 0:
@@ -512,12 +525,12 @@ def _read_frames_txt(path: Path, raw: _RawModel) -> None:
         rid = _int(path, lineno, tok[1], "rig id")
         pose = _floats(path, lineno, tok[2:9], "a pose value")
         _check_finite(path, pose, f"the pose of frame {fid}", line=lineno)
-        nd = _int(path, lineno, tok[9], "data id count")
+        nd = _int(path, lineno, tok[9], "data id count", hi=len(tok))
         rest = tok[10:]
         if len(rest) != 3 * nd:
             raise InputError(path, f"line {lineno}: frame {fid} should list {nd} (SENSOR_TYPE, SENSOR_ID, DATA_ID)")
         data_ids = [(rest[3 * j], _int(path, lineno, rest[3 * j + 1], "sensor id"),
-                     _int(path, lineno, rest[3 * j + 2], "data id")) for j in range(nd)]
+                     _int(path, lineno, rest[3 * j + 2], "data id", hi=U64)) for j in range(nd)]
         if fid in raw.frames:
             raise InputError(path, f"frame id {fid} appears twice")
         raw.frames[fid] = (rid, pose, data_ids)
@@ -570,6 +583,22 @@ def _model_file(path: Path, fmt: str, name: str) -> Path:
     return path / f"{name}{_EXT[fmt]}"
 
 
+#: the largest coordinate (points, camera translations) and camera parameter taken
+MAX_COORD = 1e9
+
+
+def _check_pose(path, pose, what: str) -> None:
+    """A stored pose (qw qx qy qz tx ty tz): a unit quaternion (COLMAP writes them so; 1e-3 off
+    is taken as it is) and a translation within `MAX_COORD`."""
+    norm = float(np.linalg.norm(pose[:4]))
+    if norm < 1e-12:
+        raise InputError(path, f"{what} has a zero rotation quaternion")
+    if abs(norm - 1.0) > 1e-3:
+        raise InputError(path, f"{what} has a rotation quaternion of length {norm:.6g}, not 1 (corrupt file?)")
+    if np.any(np.abs(pose[4:]) > MAX_COORD):
+        raise InputError(path, f"{what} has a translation beyond {MAX_COORD:g} (corrupt file?)")
+
+
 def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
     raw = _RawModel()
     rig_present = [n for n in _RIG_FILES if _model_file(path, fmt, n).is_file()]
@@ -593,9 +622,12 @@ def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
         if model not in SUPPORTED_MODELS:
             raise InputError(f_cam, f"camera {cid} uses the unsupported camera model {model} "
                              f"(supported: {', '.join(SUPPORTED_MODELS)})")
-        if w <= 0 or h <= 0:
-            raise InputError(f_cam, f"camera {cid} has an invalid size {w}x{h}")
+        if not (0 < w <= MAX_IMAGE_SIDE and 0 < h <= MAX_IMAGE_SIDE):
+            raise InputError(f_cam, f"camera {cid} has an invalid size {_clip(str(w), 24)}x{_clip(str(h), 24)} "
+                             f"(each side must be 1..{MAX_IMAGE_SIDE} pixels)")
         _check_finite(f_cam, params, f"the parameters of camera {cid}")
+        if np.any(np.abs(params) > MAX_COORD):
+            raise InputError(f_cam, f"camera {cid} has a parameter beyond {MAX_COORD:g} (corrupt file?)")
         cam = pycolmap.Camera.create_from_model_name(cid, model, 1.0, 2, 2)
         for k in cam.focal_length_idxs():
             if not params[k] > 0:
@@ -614,8 +646,8 @@ def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
             raise InputError(f_img, f"images {names[name]} and {iid} have the same name {name!r}")
         names[name] = iid
         _check_finite(f_img, pose, f"the pose of image {iid} ({name})")
-        if not rig_present and np.linalg.norm(pose[:4]) < 1e-12:
-            raise InputError(f_img, f"image {iid} ({name}) has a zero rotation quaternion")
+        if not rig_present:
+            _check_pose(f_img, pose, f"image {iid} ({_clip(name)})")
 
     # rigs and frames (pycolmap 4.x): poses live on the frames
     if rig_present:
@@ -624,8 +656,7 @@ def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
             if rid not in raw.rigs:
                 raise InputError(f_frm, f"frame {fid} refers to rig {rid}, which {f_rig.name} does not define")
             _check_finite(f_frm, pose, f"the pose of frame {fid}")
-            if np.linalg.norm(pose[:4]) < 1e-12:
-                raise InputError(f_frm, f"frame {fid} has a zero rotation quaternion")
+            _check_pose(f_frm, pose, f"frame {fid}")
             for st, sid, did in data_ids:
                 if str(st).upper() in ("0", "CAMERA"):
                     image_frame[int(did)] = fid
@@ -644,6 +675,10 @@ def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
     bad = ~np.all(np.isfinite(raw.point_xyz), axis=1)
     if np.any(bad):
         raise InputError(f_pts, f"NaN or inf in the position of point {int(raw.point_ids[np.argmax(bad)])}")
+    bad = np.any(np.abs(raw.point_xyz) > MAX_COORD, axis=1)
+    if np.any(bad):
+        raise InputError(f_pts, f"point {int(raw.point_ids[np.argmax(bad)])} lies farther than {MAX_COORD:g} "
+                         "from the origin (corrupt file?)")
     if len(raw.track_images):
         img_ids = np.array(sorted(raw.images), dtype=np.int64)
         npts = np.array([raw.images[i][3] for i in sorted(raw.images)], dtype=np.int64)
@@ -1055,7 +1090,7 @@ class Scene:
             if why == "does not exist":
                 raise InputError(path, f"image {iid} of the model is missing from the images folder")
             if why is not None:
-                raise InputError(path, f"image {iid} of the model {why.replace('regular file', 'image file')}")
+                raise InputError(path, f"image {iid} of the model {why.replace('a regular file', 'an image file')}")
             self.images.append(ImageInfo(len(self.images), iid, img.name, img.camera_id, T, path))
         self._index_of = {im.image_id: im.index for im in self.images}
         self._cache = _LRUCache(cache_bytes)

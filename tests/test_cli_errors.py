@@ -26,6 +26,8 @@ import pytest
 
 from colmap_text import edit_data_line
 from posesplat.demo import make_demo
+from posesplat.scene import image_pose, set_image_pose
+from small_models import subset_text_model
 
 # A run that finishes in a few seconds (used for the one case that needs a finished run).
 TINY = ["--quiet", "--no-rerun", "--set", "optim.steps=20", "--set", "cameras.warmup=5",
@@ -64,10 +66,10 @@ def text_model(demo, tmp_path_factory) -> Path:
 # --------------------------------------------------------------------------------------------
 
 
-def cli(*args: str, prefix: tuple = (), timeout: float = 120) -> subprocess.CompletedProcess:
+def cli(*args: str, prefix: tuple = (), timeout: float = 120, cwd: str | os.PathLike = "/") -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.run([*prefix, sys.executable, "-m", "posesplat.cli", *args], capture_output=True,
-                          text=True, timeout=timeout, env=env, cwd="/")
+                          text=True, timeout=timeout, env=env, cwd=cwd)
 
 
 def tree_hashes(*roots: Path) -> dict:
@@ -128,6 +130,8 @@ class Case:
     args: list = field(default_factory=list)
     out: Path | None = None  # default: <case>/runs/out (runs/ exists and is empty)
     prefix: tuple = ()
+    out_arg: str | None = None  # what --out says, if not str(out) (e.g. "." with cwd=out)
+    cwd: Path | None = None  # the command's working folder (default /)
 
 
 def _bin(tmp: Path, demo: Path) -> Path:
@@ -377,6 +381,164 @@ def c_camera_thrown_behind(tmp, demo, txt):
                 args=["--set", "cameras.lr_pose=1000", "--set", "cameras.warmup=0"])
 
 
+# --- issue 23: hostile input ------------------------------------------------------------------
+
+
+def _outside_image(tmp: Path, demo: Path) -> Path:
+    """A real photo of the scene outside the images folder: a name that reaches it would train."""
+    return Path(shutil.copy(demo / "images" / "view_02.png", tmp / "outside.png"))
+
+
+def c_name_dotdot_txt(tmp, demo, txt):
+    m, imgs = _txt(tmp, txt), _images(tmp, demo)
+    _outside_image(tmp, demo)
+    edit_data_line(m / "images.txt", 2, lambda t: t[:9] + ["../outside.png"])  # line 2 = image 2's pose line
+    return Case(m, imgs, m / "images.txt", ("'../outside.png'", "out of the images folder"))
+
+
+def c_name_absolute_bin(tmp, demo, txt):
+    m, imgs = _bin(tmp, demo), _images(tmp, demo)
+    target = _outside_image(tmp, demo)
+    p = m / "images.bin"
+    p.write_bytes(p.read_bytes().replace(b"view_01.png\0", str(target).encode() + b"\0"))
+    return Case(m, imgs, p, ("absolute path",))
+
+
+def c_name_control_char_bin(tmp, demo, txt):
+    m = _bin(tmp, demo)
+    p = m / "images.bin"
+    p.write_bytes(p.read_bytes().replace(b"view_04.png\0", b"view\n04.png\0"))
+    return Case(m, demo / "images", p, ("control character",))
+
+
+ALIAS_BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+    f"{b}: &{b} [{', '.join(['*' + a] * 9)}]\n" for a, b in zip("abcdefgh", "bcdefghi"))
+
+
+def c_config_alias_bomb(tmp, demo, txt):
+    cfg = tmp / "bomb.yaml"
+    cfg.write_text(ALIAS_BOMB)  # 9**9 = 387 million strings once expanded
+    assert len(ALIAS_BOMB) < 600
+    return Case(demo / "sparse" / "0", demo / "images", cfg, ("aliases",), args=["--config", str(cfg)])
+
+
+def c_config_dev_zero(tmp, demo, txt):
+    return Case(demo / "sparse" / "0", demo / "images", Path("/dev/zero"), ("character device", "not a regular file"),
+                args=["--config", "/dev/zero"])
+
+
+def c_config_fifo(tmp, demo, txt):
+    fifo = tmp / "config.fifo"  # its open() would wait for a writer forever
+    os.mkfifo(fifo)
+    return Case(demo / "sparse" / "0", demo / "images", fifo, ("fifo",), args=["--config", str(fifo)])
+
+
+def c_config_too_large(tmp, demo, txt):
+    cfg = tmp / "huge.yaml"
+    cfg.write_text("optim:\n  steps: 20\n" + "# padding\n" * 120_000)
+    return Case(demo / "sparse" / "0", demo / "images", cfg, ("larger than 1 mib",), args=["--config", str(cfg)])
+
+
+def c_config_deeply_nested(tmp, demo, txt):
+    cfg = tmp / "deep.yaml"
+    cfg.write_text("optim: " + "[" * 50_000 + "]" * 50_000 + "\n")
+    return Case(demo / "sparse" / "0", demo / "images", cfg, ("nested more than",), args=["--config", str(cfg)])
+
+
+def c_config_number_too_long(tmp, demo, txt):
+    cfg = tmp / "digits.yaml"
+    cfg.write_text("optim:\n  steps: " + "9" * 6000 + "\n")
+    return Case(demo / "sparse" / "0", demo / "images", cfg, ("4300 digits",), args=["--config", str(cfg)])
+
+
+def c_config_out_of_range(tmp, demo, txt):
+    cfg = tmp / "range.yaml"
+    cfg.write_text("splats:\n  max_gaussians: 1000000000000\n")
+    return Case(demo / "sparse" / "0", demo / "images", cfg, ("splats.max_gaussians", "<= 10000000"),
+                args=["--config", str(cfg)])
+
+
+def c_seed_option_too_big(tmp, demo, txt):
+    return Case(demo / "sparse" / "0", demo / "images", None, ("optim.seed", "<= 4294967295"),
+                args=["--seed", str(2 ** 70)])
+
+
+def c_threads_option_too_big(tmp, demo, txt):
+    return Case(demo / "sparse" / "0", demo / "images", None, ("optim.threads", "<= 1024"),
+                args=["--threads", str(10 ** 9)])
+
+
+def c_one_image(tmp, demo, txt):
+    m = subset_text_model(txt, tmp / "model", [3], min_track=1)
+    return Case(m, demo / "images", m / "images.txt", ("1 registered image", "at least 2"))
+
+
+def c_points_behind_cameras(tmp, demo, txt):
+    rec = pycolmap.Reconstruction(str(demo / "sparse" / "0"))
+    turn = np.diag([-1.0, 1.0, -1.0, 1.0])  # half a turn about each camera's y axis: the scene behind it
+    for iid in rec.reg_image_ids():
+        set_image_pose(rec, iid, turn @ image_pose(rec, iid))
+    m = tmp / "model"
+    m.mkdir()
+    rec.write(str(m))
+    return Case(m, demo / "images", m / "images.bin", ("lie behind its camera",))
+
+
+def c_out_dot(tmp, demo, txt):
+    runs = tmp / "runs"
+    runs.mkdir()  # empty: `--out .` there
+    return Case(demo / "sparse" / "0", demo / "images", Path("."), ("current folder",), out=runs, out_arg=".",
+                cwd=runs)
+
+
+def c_out_inside_model(tmp, demo, txt):
+    m = _bin(tmp, demo)
+    out = m / "refined"
+    return Case(m, demo / "images", out, ("inside the input model folder",), out=out)
+
+
+def c_out_inside_images(tmp, demo, txt):
+    imgs = _images(tmp, demo)
+    out = imgs / "deeper" / "refined"
+    return Case(demo / "sparse" / "0", imgs, out, ("inside the input images folder",), out=out)
+
+
+def c_model_file_fifo(tmp, demo, txt):
+    m = _bin(tmp, demo)
+    (m / "points3D.bin").unlink()
+    os.mkfifo(m / "points3D.bin")
+    return Case(m, demo / "images", m / "points3D.bin", ("fifo", "not a regular file"))
+
+
+def c_image_is_a_folder(tmp, demo, txt):
+    imgs = _images(tmp, demo)
+    (imgs / "view_03.png").unlink()
+    (imgs / "view_03.png").mkdir()
+    return Case(demo / "sparse" / "0", imgs, imgs / "view_03.png", ("is a folder", "not an image file"))
+
+
+def c_image_fifo(tmp, demo, txt):
+    imgs = _images(tmp, demo)
+    (imgs / "view_06.png").unlink()
+    os.mkfifo(imgs / "view_06.png")
+    return Case(demo / "sparse" / "0", imgs, imgs / "view_06.png", ("fifo", "not an image file"))
+
+
+def c_images_downscaled(tmp, demo, txt):
+    imgs = _images(tmp, demo)
+    for p in sorted(imgs.iterdir()):
+        img = cv2.imread(str(p))
+        cv2.imwrite(str(p), cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA))
+    return Case(demo / "sparse" / "0", imgs, imgs / "view_00.png", ("120x90", "240x180", "2x smaller", "data.downscale"))
+
+
+def c_checkpoint_fifo(tmp, demo, txt):
+    (tmp / "runs").mkdir()
+    os.mkfifo(tmp / "runs" / "out.checkpoint.pt")
+    return Case(demo / "sparse" / "0", demo / "images", tmp / "runs" / "out.checkpoint.pt", ("fifo",),
+                args=["--resume"])
+
+
 CASES = {
     # truncated (binary: cut at half the size; text: cut inside a data line)
     "truncated-cameras.bin": _c_trunc_bin("cameras"),
@@ -427,6 +589,38 @@ CASES = {
     "set-wrong-type": _set_case("optim.steps=1.5", ("optim.steps", "expects int")),
     "config-diverges": c_config_diverges,
     "camera-thrown-behind-the-scene": c_camera_thrown_behind,
+    # issue 23, class 1: image names that leave --images
+    "name-dotdot-txt": c_name_dotdot_txt,
+    "name-absolute-bin": c_name_absolute_bin,
+    "name-control-character-bin": c_name_control_char_bin,
+    # class 2: config files that explode
+    "config-alias-bomb": c_config_alias_bomb,
+    "config-dev-zero": c_config_dev_zero,
+    "config-fifo": c_config_fifo,
+    "config-too-large": c_config_too_large,
+    "config-deeply-nested": c_config_deeply_nested,
+    "config-number-too-long": c_config_number_too_long,
+    # class 3: numbers out of range
+    "set-seed-2**70": _set_case(f"optim.seed={2 ** 70}", ("optim.seed", "<= 4294967295")),
+    "set-steps-10**20": _set_case(f"optim.steps={10 ** 20}", ("optim.steps", "<= 1000000")),
+    "set-threads-10**9": _set_case(f"optim.threads={10 ** 9}", ("optim.threads", "<= 1024")),
+    "set-downscale-1e300": _set_case("data.downscale=1e300", ("data.downscale", "<= 100")),
+    "config-out-of-range": c_config_out_of_range,
+    "seed-option-2**70": c_seed_option_too_big,
+    "threads-option-10**9": c_threads_option_too_big,
+    # class 4: degenerate models (2 images run: tests/test_hostile.py)
+    "one-image": c_one_image,
+    "points-behind-the-cameras": c_points_behind_cameras,
+    # class 5: --out in odd places
+    "out-dot": c_out_dot,
+    "out-inside-the-model": c_out_inside_model,
+    "out-inside-the-images": c_out_inside_images,
+    # class 10: misleading messages
+    "model-file-is-a-fifo": c_model_file_fifo,
+    "image-is-a-folder": c_image_is_a_folder,
+    "image-is-a-fifo": c_image_fifo,
+    "images-downscaled-2x": c_images_downscaled,
+    "checkpoint-is-a-fifo": c_checkpoint_fifo,
 }
 
 
@@ -476,8 +670,8 @@ def _run_case(case: Case, tmp: Path, extra: tuple = ()) -> Outcome:
     before = tree_hashes(*inputs, *cfgs)
     out_before = tree_hashes(out) if out.exists() else None
     listing_before = listing(tmp)  # everything a case may create lies under its own tmp folder
-    r = cli(str(case.model), "--images", str(case.images), "--out", str(out), *TINY, *case.args, *extra,
-            prefix=case.prefix)
+    r = cli(str(case.model), "--images", str(case.images), "--out", case.out_arg or str(out), *TINY, *case.args,
+            *extra, prefix=case.prefix, cwd=case.cwd or "/")
     problems = []
     after = tree_hashes(*inputs, *cfgs)
     if after != before:

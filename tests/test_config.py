@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -438,3 +439,51 @@ def test_experiment_in_code_validates():
     exp = load_experiment(CONFIGS / "experiments" / "fox.yaml")
     exp2 = dataclasses.replace(exp, seeds=[-1])
     raises(["'seeds[0]'"], exp2.validate)
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 23: every number has a documented range; config files are bounded
+# ------------------------------------------------------------------------------------------------
+
+
+def test_every_range_is_in_default_yaml():
+    """Each key's comment in configs/default.yaml starts with the schema's range of it."""
+    import re
+
+    from posesplat.config import DEFAULT_CONFIG_PATH, key_ranges
+
+    section, documented = None, {}
+    for line in Path(DEFAULT_CONFIG_PATH).read_text().splitlines():
+        m = re.match(r"^([a-z]+):\s*$", line)
+        if m:
+            section = m.group(1)
+        m = re.match(r"^  ([A-Za-z_0-9]+):[^#]*#\s*(.*)$", line)
+        if m and section:
+            documented[f"{section}.{m.group(1)}"] = m.group(2)
+    ranges = key_ranges()
+    assert len(ranges) > 40
+    for key, rng in ranges.items():
+        assert key in documented, f"{key} has no comment in default.yaml"
+        comment = documented[key]
+        assert comment.startswith(rng) or comment.startswith(f"each in {rng}"), (key, rng, comment)
+
+
+@pytest.mark.parametrize("key", sorted(__import__("posesplat.config", fromlist=["key_ranges"]).key_ranges()))
+def test_each_range_is_checked_at_both_ends(key):
+    """Just past each end of a key's range is refused, naming the key; the default is inside it."""
+    from posesplat.config import Config, _hints, apply_overrides
+    import dataclasses
+
+    section, name = key.split(".")
+    cls = _hints(Config)[section]
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    lo, hi, lo_open, hi_open = f.metadata["range"]
+    is_int = "int" in str(_hints(cls)[name])
+    step = 1 if is_int else max(abs(hi or 1), 1) * 1e-6
+    for bound, open_, sign in ((lo, lo_open, -1), (hi, hi_open, 1)):
+        if bound is None:
+            continue
+        bad = bound if open_ else bound + sign * step
+        value = f"[{bad}]" if "list" in str(_hints(cls)[name]) else repr(bad)
+        with pytest.raises(ConfigError, match=re.escape(f"'{key}") + r".* must be"):
+            apply_overrides(Config(), [f"{key}={value}"])
