@@ -418,7 +418,7 @@ class ExperimentConfig:
         v = self.variants[i]
         cfg = base
         for j, item in enumerate(v.set):
-            where = f"variants[{i}].set[{j}] {item!r}" + (f" of {source}" if source else "")
+            where = f"variants[{i}].set[{j}] {_short(item)}" + (f" of {source}" if source else "")
             cfg = _apply_one(cfg, item, where)
         return cfg
 
