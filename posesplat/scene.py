@@ -48,7 +48,7 @@ import pycolmap
 import torch
 
 from .atomic import temp_dir
-from .errors import InputError
+from .errors import InputError, not_a_regular_file
 
 __all__ = [
     "SUPPORTED_MODELS",
@@ -369,11 +369,22 @@ def _floats(path, lineno, tokens, what) -> np.ndarray:
         raise InputError(path, f"line {lineno}: {what} is not a number") from None
 
 
-def _int(path, lineno, token, what) -> int:
+U32, U64 = 2**32 - 1, 2**64 - 1  # the largest COLMAP id of 32 and 64 bits (ids are unsigned)
+#: the largest camera width or height taken, in pixels
+MAX_IMAGE_SIDE = 1_000_000
+
+
+def _int(path, lineno, token, what, lo: int | None = 0, hi: int | None = U32) -> int:
+    """An integer token in ``[lo, hi]`` (default: a 32-bit COLMAP id)."""
     try:
-        return int(token)
+        v = int(token)
     except ValueError:
-        raise InputError(path, f"line {lineno}: {what} {token!r} is not an integer") from None
+        shown = token if len(token) <= 30 else token[:27] + "..."
+        raise InputError(path, f"line {lineno}: {what} {shown!r} is not an integer") from None
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        shown = str(v) if len(token) <= 30 else token[:27] + "..."
+        raise InputError(path, f"line {lineno}: {what} {shown} is out of range [{lo}, {hi}]")
+    return v
 
 
 def _read_cameras_txt(path: Path, raw: _RawModel) -> None:
@@ -387,8 +398,8 @@ def _read_cameras_txt(path: Path, raw: _RawModel) -> None:
         name = tok[1]
         if name not in _MODEL_NUM_PARAMS:
             raise InputError(path, f"line {lineno}: camera {cid} has an unknown camera model {name!r}")
-        w = _int(path, lineno, tok[2], "width")
-        h = _int(path, lineno, tok[3], "height")
+        w = _int(path, lineno, tok[2], "width", hi=None)
+        h = _int(path, lineno, tok[3], "height", hi=None)
         need = _MODEL_NUM_PARAMS[name]
         if len(tok) - 4 != need:
             raise InputError(
@@ -424,9 +435,11 @@ def _read_images_txt(path: Path, raw: _RawModel) -> None:
             raise InputError(path, f"line {plineno}: the 2D points of image {iid} are not X Y POINT3D_ID triples")
         vals = ptok[2::3]
         try:
-            pids = np.array([int(v) for v in vals], dtype=np.int64)
-        except ValueError:
-            raise InputError(path, f"line {plineno}: a POINT3D_ID of image {iid} is not an integer") from None
+            pids = np.array([int(v) for v in vals], dtype=np.int64)  # -1: no point
+            if len(pids) and int(pids.min()) < -1:
+                raise ValueError
+        except (ValueError, OverflowError):
+            raise InputError(path, f"line {plineno}: a POINT3D_ID of image {iid} is not an integer id (or -1)") from None
         xy = _floats(path, plineno, ptok[0::3] + ptok[1::3], "a 2D point coordinate")
         _check_finite(path, xy, f"the 2D points of image {iid}", line=plineno)
         pids_u = np.where(pids < 0, np.iinfo(np.uint64).max, pids).astype(np.uint64) if len(pids) else pids.astype(np.uint64)
@@ -445,11 +458,11 @@ def _read_points_txt(path: Path, raw: _RawModel) -> None:
             raise InputError(
                 path, f"line {lineno}: expected POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID, POINT2D_IDX)"
             )
-        pid = _int(path, lineno, tok[0], "point id")
+        pid = _int(path, lineno, tok[0], "point id", hi=U64 - 1)
         xyz = _floats(path, lineno, tok[1:4], "a point coordinate")
         _check_finite(path, xyz, f"the position of point {pid}", line=lineno)
         for t in tok[4:7]:
-            c = _int(path, lineno, t, "a colour value")
+            c = _int(path, lineno, t, "a colour value", lo=None, hi=None)
             if not 0 <= c <= 255:
                 raise InputError(path, f"line {lineno}: colour value {c} of point {pid} is not in 0..255")
         _floats(path, lineno, tok[7:8], "the error")
@@ -476,7 +489,7 @@ def _read_rigs_txt(path: Path, raw: _RawModel) -> None:
         if len(tok) < 2:
             raise InputError(path, f"line {lineno}: expected RIG_ID NUM_SENSORS ...")
         rid = _int(path, lineno, tok[0], "rig id")
-        ns = _int(path, lineno, tok[1], "sensor count")
+        ns = _int(path, lineno, tok[1], "sensor count", hi=1000)
         k, sensors = 2, []
         try:
             if ns > 0:
@@ -512,12 +525,12 @@ def _read_frames_txt(path: Path, raw: _RawModel) -> None:
         rid = _int(path, lineno, tok[1], "rig id")
         pose = _floats(path, lineno, tok[2:9], "a pose value")
         _check_finite(path, pose, f"the pose of frame {fid}", line=lineno)
-        nd = _int(path, lineno, tok[9], "data id count")
+        nd = _int(path, lineno, tok[9], "data id count", hi=len(tok))
         rest = tok[10:]
         if len(rest) != 3 * nd:
             raise InputError(path, f"line {lineno}: frame {fid} should list {nd} (SENSOR_TYPE, SENSOR_ID, DATA_ID)")
         data_ids = [(rest[3 * j], _int(path, lineno, rest[3 * j + 1], "sensor id"),
-                     _int(path, lineno, rest[3 * j + 2], "data id")) for j in range(nd)]
+                     _int(path, lineno, rest[3 * j + 2], "data id", hi=U64)) for j in range(nd)]
         if fid in raw.frames:
             raise InputError(path, f"frame id {fid} appears twice")
         raw.frames[fid] = (rid, pose, data_ids)
@@ -549,6 +562,12 @@ def detect_format(path: str | os.PathLike) -> str:
     if not path.is_dir():
         raise InputError(path, "is not a folder (expected a COLMAP model folder such as sparse/0)")
     for fmt in ("bin", "txt"):
+        for n in _MODEL_FILES + _RIG_FILES:  # a FIFO or a folder is no model file (and is never opened)
+            f = path / f"{n}{_EXT[fmt]}"
+            why = not_a_regular_file(f) if os.path.lexists(f) else None
+            if why is not None:
+                raise InputError(f, why)
+    for fmt in ("bin", "txt"):
         if all((path / f"{n}{_EXT[fmt]}").is_file() for n in _MODEL_FILES):
             return fmt
     for fmt in ("bin", "txt"):
@@ -562,6 +581,22 @@ def detect_format(path: str | os.PathLike) -> str:
 
 def _model_file(path: Path, fmt: str, name: str) -> Path:
     return path / f"{name}{_EXT[fmt]}"
+
+
+#: the largest coordinate (points, camera translations) and camera parameter taken
+MAX_COORD = 1e9
+
+
+def _check_pose(path, pose, what: str) -> None:
+    """A stored pose (qw qx qy qz tx ty tz): a unit quaternion (COLMAP writes them so; 1e-3 off
+    is taken as it is) and a translation within `MAX_COORD`."""
+    norm = float(np.linalg.norm(pose[:4]))
+    if norm < 1e-12:
+        raise InputError(path, f"{what} has a zero rotation quaternion")
+    if abs(norm - 1.0) > 1e-3:
+        raise InputError(path, f"{what} has a rotation quaternion of length {norm:.6g}, not 1 (corrupt file?)")
+    if np.any(np.abs(pose[4:]) > MAX_COORD):
+        raise InputError(path, f"{what} has a translation beyond {MAX_COORD:g} (corrupt file?)")
 
 
 def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
@@ -587,9 +622,12 @@ def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
         if model not in SUPPORTED_MODELS:
             raise InputError(f_cam, f"camera {cid} uses the unsupported camera model {model} "
                              f"(supported: {', '.join(SUPPORTED_MODELS)})")
-        if w <= 0 or h <= 0:
-            raise InputError(f_cam, f"camera {cid} has an invalid size {w}x{h}")
+        if not (0 < w <= MAX_IMAGE_SIDE and 0 < h <= MAX_IMAGE_SIDE):
+            raise InputError(f_cam, f"camera {cid} has an invalid size {_clip(str(w), 24)}x{_clip(str(h), 24)} "
+                             f"(each side must be 1..{MAX_IMAGE_SIDE} pixels)")
         _check_finite(f_cam, params, f"the parameters of camera {cid}")
+        if np.any(np.abs(params) > MAX_COORD):
+            raise InputError(f_cam, f"camera {cid} has a parameter beyond {MAX_COORD:g} (corrupt file?)")
         cam = pycolmap.Camera.create_from_model_name(cid, model, 1.0, 2, 2)
         for k in cam.focal_length_idxs():
             if not params[k] > 0:
@@ -608,8 +646,8 @@ def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
             raise InputError(f_img, f"images {names[name]} and {iid} have the same name {name!r}")
         names[name] = iid
         _check_finite(f_img, pose, f"the pose of image {iid} ({name})")
-        if not rig_present and np.linalg.norm(pose[:4]) < 1e-12:
-            raise InputError(f_img, f"image {iid} ({name}) has a zero rotation quaternion")
+        if not rig_present:
+            _check_pose(f_img, pose, f"image {iid} ({_clip(name)})")
 
     # rigs and frames (pycolmap 4.x): poses live on the frames
     if rig_present:
@@ -618,8 +656,7 @@ def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
             if rid not in raw.rigs:
                 raise InputError(f_frm, f"frame {fid} refers to rig {rid}, which {f_rig.name} does not define")
             _check_finite(f_frm, pose, f"the pose of frame {fid}")
-            if np.linalg.norm(pose[:4]) < 1e-12:
-                raise InputError(f_frm, f"frame {fid} has a zero rotation quaternion")
+            _check_pose(f_frm, pose, f"frame {fid}")
             for st, sid, did in data_ids:
                 if str(st).upper() in ("0", "CAMERA"):
                     image_frame[int(did)] = fid
@@ -638,6 +675,10 @@ def _precheck(path: Path, fmt: str, need_points: bool = True) -> _RawModel:
     bad = ~np.all(np.isfinite(raw.point_xyz), axis=1)
     if np.any(bad):
         raise InputError(f_pts, f"NaN or inf in the position of point {int(raw.point_ids[np.argmax(bad)])}")
+    bad = np.any(np.abs(raw.point_xyz) > MAX_COORD, axis=1)
+    if np.any(bad):
+        raise InputError(f_pts, f"point {int(raw.point_ids[np.argmax(bad)])} lies farther than {MAX_COORD:g} "
+                         "from the origin (corrupt file?)")
     if len(raw.track_images):
         img_ids = np.array(sorted(raw.images), dtype=np.int64)
         npts = np.array([raw.images[i][3] for i in sorted(raw.images)], dtype=np.int64)
@@ -895,6 +936,55 @@ class _LRUCache:
             self.nbytes = 0
 
 
+#: the longest image name taken (bytes of UTF-8), and the longest part of it between slashes
+MAX_IMAGE_NAME_BYTES, MAX_NAME_PART_BYTES = 1024, 255
+
+
+def _clip(text: str, n: int = 60) -> str:
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _bad_image_name(name: str) -> str | None:
+    """Why an image name is refused (None if it is fine): it must be a relative path that stays
+    inside the images folder (no ``..`` part, not absolute), without control characters, at most
+    `MAX_IMAGE_NAME_BYTES` bytes. Symlinks inside the images folder are followed wherever they
+    point: the name is checked, not the file it leads to."""
+    if any(ord(ch) < 32 or ord(ch) == 127 for ch in name):
+        return "holds a control character"
+    size = len(name.encode("utf-8", "surrogateescape"))
+    if size > MAX_IMAGE_NAME_BYTES:
+        return f"is longer than {MAX_IMAGE_NAME_BYTES} bytes ({size})"
+    if name.startswith("/") or os.path.isabs(name):
+        return "is an absolute path (names must be relative to the images folder)"
+    parts = name.replace("\\", "/").split("/")
+    if ".." in parts:
+        return "leads out of the images folder ('..'); names must stay inside it"
+    if any(len(p.encode("utf-8", "surrogateescape")) > MAX_NAME_PART_BYTES for p in parts):
+        return f"has a part longer than {MAX_NAME_PART_BYTES} bytes"
+    return None
+
+
+def _size_mismatch(size: tuple[int, int], cam: "CameraInfo", downscale: float) -> str:
+    """The message for a photo whose size is not its camera's; it says so when the two differ by
+    one factor on both sides (photos downscaled, or a model made on downscaled photos)."""
+    (w, h), (W, H) = size, (cam.width, cam.height)
+    msg = f"is {w}x{h} pixels but its camera {cam.camera_id} in the model is {W}x{H}"
+    smaller = W > w  # the photos smaller than the camera
+    (bw, bh), (sw, sh) = ((W, H), (w, h)) if smaller else ((w, h), (W, H))
+    if min(sw, sh) <= 0 or bw <= sw:
+        return msg
+    k = bw / sw
+    if k < 1.2 or abs(bh / k - sh) >= 1:  # no factor, or not one factor on both sides
+        return msg
+    kr = round(k)
+    factor = str(kr) if abs(bw / kr - sw) < 1 and abs(bh / kr - sh) < 1 else f"{k:.3g}"
+    if smaller:
+        return (msg + f": the photos are {factor}x smaller than the model's camera (downscaled photos?); give the "
+                f"photos at the model's size, posesplat downscales them itself (data.downscale, now {downscale:g})")
+    return (msg + f": the photos are {factor}x larger than the model's camera (a model made on downscaled "
+            "photos?); give the photos the model was made on, or a model of these photos")
+
+
 def _read_image_file(path: Path) -> np.ndarray:
     """BGR(A) image as read by OpenCV, EXIF orientation ignored (as COLMAP does)."""
     try:
@@ -993,9 +1083,15 @@ class Scene:
         for iid in sorted(reconstruction.reg_image_ids()):
             img = reconstruction.image(iid)
             T = torch.from_numpy(image_pose(reconstruction, iid))
+            why = _bad_image_name(img.name)
+            if why is not None:
+                raise InputError(self._file("images"), f"image {iid} has the name {_clip(img.name)!r}, which {why}")
             path = self.images_dir / img.name
-            if check_images and not path.is_file():
+            why = not_a_regular_file(path) if check_images else None
+            if why == "does not exist":
                 raise InputError(path, f"image {iid} of the model is missing from the images folder")
+            if why is not None:
+                raise InputError(path, f"image {iid} of the model {why.replace('a regular file', 'an image file')}")
             self.images.append(ImageInfo(len(self.images), iid, img.name, img.camera_id, T, path))
         self._index_of = {im.image_id: im.index for im in self.images}
         self._cache = _LRUCache(cache_bytes)
@@ -1048,8 +1144,31 @@ class Scene:
             cam = self.cameras[info.camera_id]
             w, h = _image_size(info.path)
             if (w, h) != (cam.width, cam.height):
-                raise InputError(info.path, f"is {w}x{h} pixels but its camera {cam.camera_id} in the model is "
-                                 f"{cam.width}x{cam.height}")
+                raise InputError(info.path, _size_mismatch((w, h), cam, self.downscale))
+
+    def check_refinable(self) -> None:
+        """Raise InputError (naming the model file) for a model a refinement cannot run on: fewer
+        than 2 registered images (one photo cannot tell the cameras from the splats), an image
+        whose observed 3D points all lie behind its camera (a broken pose or broken points), or no
+        image observing a point in front of it (nothing fixes the step sizes of the cameras)."""
+        f_img, f_pts = self._file("images"), self._file("points3D")
+        if len(self.images) < 2:
+            raise InputError(f_img, f"has {len(self.images)} registered image(s): a refinement needs at least 2")
+        obs = all_observations(self.reconstruction, [im.image_id for im in self.images])
+        seen = 0
+        for info in self.images:
+            xyz = obs[info.image_id][0]
+            if not len(xyz):
+                continue
+            T = info.viewmat.numpy()
+            z = xyz @ T[2, :3] + T[2, 3]
+            if not np.any(z > 0):
+                raise InputError(f_img, f"image {info.image_id} ({_clip(info.name)}): all {len(xyz)} 3D points "
+                                 "it observes lie behind its camera (a broken pose, or broken points in "
+                                 f"{f_pts.name})")
+            seen += 1
+        if not seen:
+            raise InputError(f_pts, "no image observes any of its 3D points (the tracks are empty)")
 
     def _file(self, name: str) -> Path:
         base = self.model_path if self.model_path is not None else Path("<model>")
@@ -1146,8 +1265,7 @@ class Scene:
         img = _read_image_file(info.path)
         h, w = img.shape[:2]
         if (w, h) != (cam.width, cam.height):
-            raise InputError(info.path, f"is {w}x{h} pixels but its camera {cam.camera_id} in the model is "
-                             f"{cam.width}x{cam.height}")
+            raise InputError(info.path, _size_mismatch((w, h), cam, self.downscale))
         scale = 65535.0 if img.dtype == np.uint16 else 255.0 if img.dtype == np.uint8 else 1.0
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)

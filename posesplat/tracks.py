@@ -17,7 +17,8 @@ import numpy as np
 import pycolmap
 import torch
 
-from .metrics import bundle_adjust, tracks_intrinsics, umeyama
+from .gauge import camera_similarity
+from .metrics import bundle_adjust, tracks_intrinsics
 from .scene import all_observations, image_pose, pinhole_intrinsics
 
 
@@ -136,9 +137,8 @@ def adjust_everything(rec: pycolmap.Reconstruction, *, poses: bool = True, focal
                         constant_images=constant_images, constant_cameras=constant_cameras)
     if poses and not constant_images:
         ids = sorted(rec.reg_image_ids())
-        src = np.array([out.image(i).projection_center() for i in ids])
-        dst = np.array([rec.image(i).projection_center() for i in ids])
-        sim = umeyama(src, dst)
+        sim = camera_similarity(torch.stack([torch.from_numpy(image_pose(out, i)) for i in ids]),
+                                torch.stack([torch.from_numpy(image_pose(rec, i)) for i in ids]))
         out.transform(pycolmap.Sim3d(float(sim.scale), pycolmap.Rotation3d(sim.rotation), sim.translation))
     return out
 
