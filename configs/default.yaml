@@ -52,8 +52,10 @@ cameras:
                           # sees keeps its intrinsics): SfM holds the principal point at the centre and guesses the
                           # distortion; the photos then undistort with its distortion, the splats seed from its
                           # points. none | all (not where most images have a camera of their own)
-  track_weight: 0.0       # [0.0, 1e6] the model's keypoints in the loss too: weight x mean Huber (2 px) reprojection cost of the
-                          # image's keypoints against its tracks' points (triangulated afresh at each restart); 0 = off
+  track_weight: 0.05      # [0.0, 1e6] the model's keypoints in the loss too: weight x mean Huber (2 px) reprojection cost of
+                          # the image's keypoints against its tracks' points (triangulated afresh at each restart); without
+                          # it the photometric fit moves the principal point 0.6-2.3 px away from the initial adjustment's
+                          # and the truth (benchmarks/sfm_truth.py, docs/accuracy.md); 0 = off
   fixed_images: []        # image names held fixed (e.g. [0001.jpg]); gauge anchors
   fixed_cameras: []       # each in [1, 4294967295]: COLMAP camera ids whose intrinsics are held fixed
   warmup: 50              # [0, 1000000] splat-only steps before the cameras move; a longer one lets the splats fit

@@ -185,8 +185,9 @@ class CamerasConfig:
     # the model's keypoints in the photometric loss too: this weight x the mean Huber cost (full-
     # resolution pixels, 2 px) of the image's reprojection residuals against its tracks' points
     # (held, triangulated afresh at each splat restart); pulls the cameras to the tracks where the
-    # photos leave them free. 0 = off
-    track_weight: float = _f(0.0, 0.0, 1e6)
+    # photos leave them free (demo, fox through SfM: the cameras end at the bundle adjustment's
+    # figures instead of 0.3-2 px further off in the principal point; docs/accuracy.md). 0 = off
+    track_weight: float = _f(0.05, 0.0, 1e6)
     fixed_images: list[str] = field(default_factory=list)  # image names held fixed
     fixed_cameras: list[int] = _f(lo=1, hi=2**32 - 1, factory=list)  # COLMAP camera ids held fixed
     warmup: int = _f(50, 0, MAX_STEPS)  # splat-only steps before the cameras move (longer: the splats absorb the camera errors)
