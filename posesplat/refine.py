@@ -851,6 +851,8 @@ class Refiner:
         for k, cid in enumerate(sorted(scene.cameras)):
             cameras.append({"camera_id": cid, "model": scene.cameras[cid].model,
                             "before": dict(zip(("fx", "fy", "cx", "cy"), map(float, K0[k]))),
+                            # where the photometric fit started: the initial adjustment's, else the input's
+                            "start": dict(zip(("fx", "fy", "cx", "cy"), map(float, self.cams.intrinsics0[k]))),
                             "after": dict(zip(("fx", "fy", "cx", "cy"), map(float, K1[k])))})
         reproj_before = reprojection_errors(scene.input_reconstruction)
         reproj_after = reprojection_errors(scene.reconstruction, viewmats=viewmats, intrinsics=intrinsics)

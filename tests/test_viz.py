@@ -123,7 +123,7 @@ def test_values_match_the_report(run):
     for key in ("fx", "fy", "cx", "cy"):
         rows = rec[f"/scalars/intrinsics/{cid}/{key}"]
         assert _steps(rows) == LOGGED + [STEPS]
-        assert rows[0][1]["Scalars:scalars"] == [cam["before"][key]]  # cameras held during the warm-up
+        assert rows[0][1]["Scalars:scalars"] == [cam["start"][key]]  # cameras held during the warm-up
         assert rows[-1][1]["Scalars:scalars"] == [cam["after"][key]]
     assert cam["after"]["fx"] != cam["before"]["fx"]  # the cameras did move
     name = _names(report)[0]
