@@ -130,7 +130,9 @@ class Refiner:
         threads = cfg.optim.threads or os.cpu_count() or 1
         set_num_threads(threads)
         torch.set_num_threads(1)  # torch's ops here are small; its threads would only compete
+        t_ba = time.perf_counter()
         self.initial_ba_report = self._initial_adjustment()
+        self.initial_ba_s = time.perf_counter() - t_ba
         xyz, rgb = points3d(scene)
         self.seed_points = (xyz, rgb)  # [P,3] each: what the splats start from (and restart from)
         self.splats = self._seed_splats()
@@ -221,7 +223,6 @@ class Refiner:
         c, scene = self.cfg.cameras, self.scene
         if c.initial_ba == "none" or not c.any_refined:
             return None
-        t0 = time.perf_counter()
         rec = scene.reconstruction
         lone = lone_camera_ids(rec)
         lone_images = sum(1 for iid in rec.reg_image_ids() if int(rec.image(iid).camera_id) in set(lone))
@@ -246,8 +247,7 @@ class Refiner:
                 "reprojection_px": {"before": reprojection_errors(rec)["mean"], "after": reprojection_errors(out)["mean"]},
                 "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
                 "cameras": {str(cid): {"before": before[cid], "after": [float(v) for v in out.camera(cid).params]}
-                            for cid in sorted(out.cameras)},
-                "time_s": time.perf_counter() - t0}
+                            for cid in sorted(out.cameras)}}
 
     def _restart_points(self) -> tuple[torch.Tensor, torch.Tensor]:
         """[P,3] points and [P,3] colours a restart seeds from (``splats.restart_points``)."""
@@ -789,6 +789,8 @@ class Refiner:
             "skipped": self.skipped, "warmup_eval": self.warmup_eval, "polish_s": self.polish_s,
             "lm_s": self.lm_s,
             "undistort": {int(cid): list(self.scene.undistortion_intrinsics(cid)) for cid in sorted(self.scene.cameras)},
+            # the track term's points, triangulated afresh at each restart
+            "track_points": self.track_term.X.clone() if self.track_term is not None else None,
         }
 
     def load_state_dict(self, st: dict) -> None:
@@ -818,6 +820,8 @@ class Refiner:
         self.lm_s = float(st.get("lm_s", 0.0))
         if "undistort" in st:
             self._undistort_to({int(cid): K for cid, K in st["undistort"].items()})
+        if self.track_term is not None and st.get("track_points") is not None:
+            self.track_term.X = st["track_points"].clone()
 
     @torch.no_grad()
     def finish(self, train_s: float) -> RefineResult:
@@ -881,7 +885,7 @@ class Refiner:
             "skipped_steps": self.skipped,
             "gaussians": len(self.splats),
             "conditioning_px_per_unit": self.hints,
-            "time_s": {"train": train_s, "camera_polish": self.polish_s, "camera_lm": self.lm_s,
+            "time_s": {"initial_ba": self.initial_ba_s, "train": train_s, "camera_polish": self.polish_s, "camera_lm": self.lm_s,
                        "final_ba": self.ba_s, "final_ba_splats": self.ba_splats_s},
             # the final pose Levenberg-Marquardt (cameras.lm_iterations): mean Huber loss of the
             # photometric residual over the images it moved, before and after (null: it did not run)
