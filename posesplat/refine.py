@@ -225,14 +225,15 @@ class Refiner:
             return None
         rec = scene.reconstruction
         lone = lone_camera_ids(rec)
-        lone_images = sum(1 for iid in rec.reg_image_ids() if int(rec.image(iid).camera_id) in set(lone))
+        lone_set = set(lone)
+        lone_images = sum(1 for iid in rec.reg_image_ids() if int(rec.image(iid).camera_id) in lone_set)
         if lone_images > 0.5 * rec.num_reg_images():
             return {"mode": c.initial_ba, "skipped": "most images have a camera of their own"}
         if len(rec.points3D) == 0:
             return {"mode": c.initial_ba, "skipped": "no points"}
         names = {im.name: im.image_id for im in scene.images}
         fixed_images = [names[n] for n in c.fixed_images if n in names]
-        fixed_cameras = sorted(set(lone) | {int(cid) for cid in c.fixed_cameras})
+        fixed_cameras = sorted(lone_set | {int(cid) for cid in c.fixed_cameras})
         out = adjust_everything(rec, poses=c.poses, focal=c.focal, principal_point=c.principal_point,
                                 constant_images=fixed_images, constant_cameras=fixed_cameras)
         ok = all(np.isfinite(image_pose(out, iid)).all() for iid in out.reg_image_ids()) and \
