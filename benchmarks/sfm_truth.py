@@ -11,7 +11,11 @@ In the same run, each of these is scored against the truth (``refine-cameras eva
 - ``ba``: one ``pycolmap.bundle_adjustment`` of that model with focal length, principal point and
   extra (distortion) parameters free: the strongest simple baseline;
 - ``posesplat``: ``refine-cameras`` with the default config;
-- ``posesplat_no_final_ba``: the same with ``cameras.final_ba=none``.
+- ``posesplat_no_final_ba``: the same with ``cameras.final_ba=none``;
+- ``posesplat_from_truth`` (a diagnostic, not a method): the SfM model with the true cameras
+  (distortion 0, points triangulated from them), refined photometrically alone
+  (``cameras.initial_ba=none``, ``track_weight=0``, ``final_ba=none``): how far the photometric fit
+  wanders from the truth when it starts there, the floor below which it cannot place the cameras.
 
 The scene (splats, photos, SfM) is built once into ``--cache`` (default
 ``~/.cache/posesplat/sfm_truth``; never inside the repository: the fox splats derive from the fox
@@ -42,11 +46,14 @@ import pycolmap  # noqa: E402
 
 from posesplat.environment import describe  # noqa: E402
 from posesplat.metrics import bundle_adjust, pose_errors  # noqa: E402
-from posesplat.truth import fox_scene, garden_scene, run_sfm, tiny_scene, truth_model, write_photos  # noqa: E402
+from posesplat.truth import (fox_scene, garden_scene, run_sfm, tiny_scene, truth_model, truth_start_model,  # noqa: E402
+                             write_photos)
 
 DATA = ROOT.parent / "shared" / "data"
 METRICS = ("rotation_deg", "translation_rel", "focal_pct", "pp_px")
-METHODS = ("colmap", "ba", "posesplat", "posesplat_no_final_ba")
+METHODS = ("colmap", "ba", "posesplat", "posesplat_no_final_ba", "posesplat_from_truth")
+# the photometric fit alone, from the truth
+FROM_TRUTH = ["cameras.initial_ba=none", "cameras.track_weight=0", "cameras.final_ba=none"]
 # fox: the splats come from refine-cameras itself with the cameras held (COLMAP's are the truth's)
 FOX_TRAIN = ["--set", "cameras.poses=false", "--set", "cameras.focal=false", "--set", "cameras.principal_point=false",
              "--set", "cameras.final_ba=none", "--set", "splats.restart_at=[]", "--set", "optim.steps=2500",
@@ -117,6 +124,15 @@ def sfm_model(folder: Path, variant: str) -> Path:
     return model
 
 
+def from_truth_model(folder: Path, variant: str, rec: pycolmap.Reconstruction, truth: pycolmap.Reconstruction) -> Path:
+    """The SfM model of ``variant`` with the true cameras (:func:`posesplat.truth.truth_start_model`; built once)."""
+    model = folder / f"sfm-{variant}" / "truth-start"
+    if not (model / "cameras.bin").exists():
+        model.mkdir(parents=True, exist_ok=True)
+        truth_start_model(rec, truth).write_binary(str(model))
+    return model
+
+
 def _scores(pred: pycolmap.Reconstruction, truth: pycolmap.Reconstruction) -> dict:
     e = pose_errors(pred, truth)
     out = {k: e[k]["median"] for k in METRICS}
@@ -175,10 +191,12 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             ba = bundle_adjust(rec, poses=True, focal=True, principal_point=True, distortion=True)
             row["ba"] = dict(_scores(ba, truth), time_s=time.perf_counter() - t0)
-        for method, extra in (("posesplat", []), ("posesplat_no_final_ba", ["cameras.final_ba=none"])):
+        for method, extra in (("posesplat", []), ("posesplat_no_final_ba", ["cameras.final_ba=none"]),
+                              ("posesplat_from_truth", FROM_TRUTH)):
             if method in a.methods:
+                start = model if method != "posesplat_from_truth" else from_truth_model(folder, variant, rec, truth)
                 out = folder / f"sfm-{variant}" / f"{method}-{label}"
-                jobs.append((variant, method, model, out, sets + extra))
+                jobs.append((variant, method, start, out, sets + extra))
     with ThreadPoolExecutor(max(1, a.parallel)) as pool:
         futures = [(v, m, pool.submit(_posesplat, model, folder / "images", out, s, a.threads))
                    for v, m, model, out, s in jobs]

@@ -12,6 +12,8 @@ held at the centre, a distortion guessed, points triangulated from the wrong cam
 - :func:`write_photos`: each photo rendered at ``supersample`` x the size and area-downsampled, then
   saved as JPEG, so the photos are not sampled as the refiner renders them.
 - :func:`truth_model`: the true cameras as a COLMAP model (no points), for ``refine-cameras eval``.
+- :func:`truth_start_model`: an SfM model with its cameras replaced by the true ones, to measure how
+  far the photometric fit wanders from the truth when it starts there.
 - :func:`run_sfm`: pycolmap's default SfM on a folder of photos.
 """
 
@@ -32,7 +34,8 @@ from .gaussians import Splats, load_ply, rgb_to_sh0
 from .render import render
 from .scene import image_pose
 
-__all__ = ["TruthScene", "fox_scene", "garden_scene", "tiny_scene", "write_photos", "truth_model", "run_sfm"]
+__all__ = ["TruthScene", "fox_scene", "garden_scene", "tiny_scene", "write_photos", "truth_model", "truth_start_model",
+           "run_sfm"]
 
 
 @dataclass
@@ -206,6 +209,28 @@ def truth_model(scene: TruthScene) -> pycolmap.Reconstruction:
         im = pycolmap.Image(name=scene.image_name(i), camera_id=1, image_id=i + 1)
         rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
     return rec
+
+
+def truth_start_model(sfm: pycolmap.Reconstruction, truth: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
+    """``sfm`` (its keypoints and tracks) with every image's pose and every camera's intrinsics
+    replaced by ``truth``'s (matched by image name; one true PINHOLE camera), any distortion set to
+    0 (the photos have none) and the points triangulated from the true cameras."""
+    from .scene import set_image_pose, set_pinhole_intrinsics
+    from .tracks import retriangulated
+
+    work = pycolmap.Reconstruction(sfm)
+    by_name = {im.name: iid for iid, im in truth.images.items()}
+    for iid in work.reg_image_ids():
+        set_image_pose(work, iid, image_pose(truth, by_name[work.image(iid).name]))
+    fx, fy, cx, cy = (float(v) for v in next(iter(truth.cameras.values())).params[:4])
+    for cid in work.cameras:
+        cam = work.camera(cid)
+        set_pinhole_intrinsics(cam, fx, fy, cx, cy)
+        params = cam.params.copy()
+        for k in cam.extra_params_idxs():
+            params[k] = 0.0
+        cam.params = params
+    return retriangulated(work)
 
 
 def _recast_cameras(db_path: Path, camera_model: str) -> None:

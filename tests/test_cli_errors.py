@@ -25,7 +25,6 @@ import pycolmap
 import pytest
 
 from colmap_text import edit_data_line
-from posesplat.demo import make_demo
 from posesplat.scene import image_pose, set_image_pose
 from small_models import subset_text_model
 
@@ -34,31 +33,6 @@ TINY = ["--quiet", "--no-rerun", "--set", "optim.steps=20", "--set", "cameras.wa
         "--set", "data.downscale=4", "--set", "splats.densify_from=5", "--set", "splats.densify_until=15",
         "--set", "splats.densify_every=5", "--set", "optim.threads=1"]
 PREFIX = "refine-cameras: error: "
-
-
-# --------------------------------------------------------------------------------------------
-# The demo scene (built once per session; tests/test_reliability.py shares the same folder)
-# --------------------------------------------------------------------------------------------
-
-
-def demo_scene_dir(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.getbasetemp() / "posesplat-demo-scene"
-    if not (folder / "sparse" / "0").is_dir():
-        make_demo(folder)
-    return folder
-
-
-@pytest.fixture(scope="session")
-def demo(tmp_path_factory) -> Path:
-    return demo_scene_dir(tmp_path_factory)
-
-
-@pytest.fixture(scope="session")
-def text_model(demo, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("text-model")
-    pycolmap.Reconstruction(str(demo / "sparse" / "0")).write_text(str(out))
-    assert (out / "cameras.txt").is_file() and (out / "images.txt").is_file()
-    return out
 
 
 # --------------------------------------------------------------------------------------------

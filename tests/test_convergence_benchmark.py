@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -10,7 +9,6 @@ import torch
 
 from benchmark_scripts import load_benchmark
 from posesplat.cameras import CameraParams
-from posesplat.demo import make_demo
 from posesplat.metrics import pose_errors
 from posesplat.scene import Scene, load_model
 
@@ -18,11 +16,6 @@ from posesplat.scene import Scene, load_model
 
 def _module():
     return load_benchmark("convergence")
-
-
-@pytest.fixture(scope="module")
-def demo(tmp_path_factory) -> Path:
-    return make_demo(tmp_path_factory.mktemp("conv") / "demo")
 
 
 def test_scorer_agrees_with_eval(demo):

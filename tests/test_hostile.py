@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import random
 import shutil
 import signal
 import subprocess
@@ -25,7 +24,7 @@ import pycolmap
 import pytest
 import torch
 
-from test_cli_errors import PREFIX, TINY, cli, demo_scene_dir, listing, tree_hashes
+from test_cli_errors import PREFIX, TINY, cli, listing, tree_hashes
 from small_models import subset_text_model
 
 HERE = Path(__file__).parent
@@ -35,16 +34,6 @@ LONG = ["--quiet", "--no-rerun", "--set", "cameras.warmup=10", "--set", "data.do
         "--set", "optim.steps=200", "--set", "run.checkpoint_every=20", "--set", "optim.threads=1"]
 
 
-@pytest.fixture(scope="session")
-def demo(tmp_path_factory) -> Path:
-    return demo_scene_dir(tmp_path_factory)
-
-
-@pytest.fixture(scope="session")
-def text_model(demo, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("hostile-text-model")
-    pycolmap.Reconstruction(str(demo / "sparse" / "0")).write_text(str(out))
-    return out
 
 
 def command(model: Path, images: Path, out: Path, *args: str) -> list:

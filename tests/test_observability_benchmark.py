@@ -6,14 +6,13 @@ from __future__ import annotations
 import pytest
 
 from benchmark_scripts import load_benchmark
-from posesplat.demo import make_demo
 from posesplat.metrics import perturb
 from posesplat.scene import load_model
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    return load_model(make_demo(tmp_path_factory.mktemp("obs") / "demo") / "reference" / "0")[0]
+def reference(demo):
+    return load_model(demo / "reference" / "0")[0]
 
 
 def test_tracks_only_recovers_poses_and_focal(reference):

@@ -23,7 +23,6 @@ import pytest
 import torch
 import yaml
 
-from posesplat.demo import make_demo
 
 COMMON = ["--quiet", "--no-rerun", "--set", "cameras.warmup=10", "--set", "data.downscale=4",
           "--set", "splats.densify_from=10", "--set", "splats.densify_until=30", "--set", "splats.densify_every=10"]
@@ -39,13 +38,6 @@ UNSTABLE_REPORT_KEYS = ("time_s", "environment", "peak_memory_mb")
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="session")
-def demo(tmp_path_factory) -> Path:
-    # the same folder tests/test_cli_errors.py uses: built once per session
-    folder = tmp_path_factory.getbasetemp() / "posesplat-demo-scene"
-    if not (folder / "sparse" / "0").is_dir():
-        make_demo(folder)
-    return folder
 
 
 def tree_hashes(*roots: Path) -> dict:

@@ -7,7 +7,7 @@ import torch
 
 import posesplat
 from posesplat import reference
-from posesplat.render import _Project, _Rasterize
+from posesplat.render import _Project
 
 from scenes import GRAD_KEYS, args_of, random_scene, with_grad
 

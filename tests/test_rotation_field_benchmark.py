@@ -9,7 +9,6 @@ import pycolmap
 import pytest
 
 from benchmark_scripts import load_benchmark
-from posesplat.demo import make_demo
 from posesplat.metrics import rotvec
 from posesplat.scene import image_pose, load_model, set_image_pose
 
@@ -20,8 +19,8 @@ def _module():
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    return load_model(make_demo(tmp_path_factory.mktemp("field") / "demo") / "reference" / "0")[0]
+def reference(demo):
+    return load_model(demo / "reference" / "0")[0]
 
 
 def _with_errors(ref, errors, sim_R, sim_s, sim_t):

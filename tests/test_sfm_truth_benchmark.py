@@ -17,7 +17,7 @@ def run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sfm_truth")
     out, md = tmp / "r.json", tmp / "r.md"
     assert bench.main(["--scene", "tiny", "--cache", str(tmp / "cache"), "--variants", "PINHOLE",
-                       "--methods", "colmap", "ba", "posesplat", "--parallel", "1", "--json", str(out),
+                       "--methods", "colmap", "ba", "posesplat", "posesplat_from_truth", "--parallel", "1", "--json", str(out),
                        "--md", str(md)]) == 0
     return json.loads(out.read_text()), md.read_text(), tmp / "cache"
 
@@ -49,3 +49,23 @@ def test_an_off_centre_principal_point_is_recovered_from_sfm_input(run):
     row = run[0]["results"]["PINHOLE"]
     assert row["posesplat"]["pp_px"] < 0.5 * row["colmap"]["pp_px"]
     assert row["posesplat"]["rotation_deg"] < 0.75 * row["colmap"]["rotation_deg"]
+
+
+def test_the_truth_start_model_is_the_truth_and_its_run_is_scored(run):
+    """The diagnostic start: the SfM model's tracks with the true cameras (error 0, distortion 0,
+    points triangulated from them), refined and scored like the others (60 steps here: how far it
+    wanders is for the real scenes to tell)."""
+    import pycolmap
+
+    from posesplat.metrics import pose_errors
+
+    doc, _, cache = run
+    start = pycolmap.Reconstruction(str(cache / "tiny" / "sfm-PINHOLE" / "truth-start"))
+    truth = pycolmap.Reconstruction(str(cache / "tiny" / "truth"))
+    e = pose_errors(start, truth)
+    assert e["rotation_deg"]["max"] < 1e-9 and e["pp_px"]["max"] < 1e-9 and e["focal_pct"]["max"] < 1e-9
+    assert len(start.points3D) > 100
+    assert all(c.params[-1] == 0.0 or len(c.params) == 4 for c in start.cameras.values())
+    r = doc["results"]["PINHOLE"]["posesplat_from_truth"]
+    assert r["images"] == 10 and all(math.isfinite(r[k]) for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px"))
+    assert f"| posesplat_from_truth | {r['rotation_deg']:.4g} |" in run[1]

@@ -8,7 +8,6 @@ import pycolmap
 import pytest
 import torch
 
-from posesplat.demo import make_demo
 from posesplat.metrics import perturb, pose_errors, reprojection_errors, with_cameras
 from benchmark_scripts import load_benchmark
 from posesplat.scene import load_model, pinhole_intrinsics, set_pinhole_intrinsics
@@ -56,11 +55,6 @@ def test_parallel_rays_give_no_point():
     X, V, tracks = _synthetic()
     twice = Tracks([0, 1], tracks.point_ids, [tracks.point[0]] * 2, [tracks.ray[0]] * 2)  # one view twice
     assert bool(torch.isnan(triangulate(twice, V[:1].expand(2, 4, 4))).all())
-
-
-@pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    return make_demo(tmp_path_factory.mktemp("tracks") / "demo")
 
 
 def test_keypoints_of_a_distorted_camera_give_the_pinhole_rays(demo):

@@ -4,8 +4,6 @@ follow the distortion that the twin drops."""
 
 from __future__ import annotations
 
-import math
-import shutil
 from pathlib import Path
 
 import cv2
