@@ -194,6 +194,10 @@ class CamerasConfig:
     # a camera seen by one image only: its intrinsics wait this long (the poses do not), since
     # nothing but the splats holds such a focal length, and young splats let it drift with the depth
     lone_camera_warmup: int = _f(300, 0, MAX_STEPS)
+    # every camera's focal length and principal point hold before this step (the poses move from
+    # `warmup`): young splats drag the intrinsics along a direction the photos hardly pin (focal ~
+    # depth, principal point ~ a common turn); 0 = from the warm-up
+    intrinsics_from: int = _f(0, 0, MAX_STEPS)
     lr_pose: float = _f(0.05, 0.0, MAX_LR)  # Adam step; with condition=true, in pixels of point motion
     lr_focal: float = _f(0.1, 0.0, MAX_LR)
     lr_pp: float = _f(0.3, 0.0, MAX_LR)

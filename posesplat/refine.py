@@ -434,17 +434,18 @@ class Refiner:
         intrinsics of cameras seen by one image hold still while ``_lone_held``."""
         before = self.cams.pose_delta.detach().clone()
         held = []
-        if self._lone_held(step):
+        mask = self._intrinsics_held(step)
+        if bool(mask.any()):
             # no gradient, and their values put back after the step: Adam's momentum from before a
             # splat restart would move them otherwise
             for p in (self.cams.log_focal_delta, self.cams.pp_delta):
                 if p.grad is not None:
-                    p.grad[self.lone_cameras] = 0
-                held.append((p, p.detach()[self.lone_cameras].clone()))
+                    p.grad[mask] = 0
+                held.append((p, p.detach()[mask].clone()))
         opt.step()  # momentum moves every image, not only this one: check them all
         with torch.no_grad():
             for p, value in held:
-                p[self.lone_cameras] = value
+                p[mask] = value
         behind = self._behind_the_scene()
         if not behind.any():
             return True
@@ -452,6 +453,13 @@ class Refiner:
             self.cams.pose_delta[behind] = before[behind]
         self._reject(step, int(behind.nonzero()[0]), "camera driven behind the scene")
         return False
+
+    def _intrinsics_held(self, step: int) -> torch.Tensor:
+        """[C] bool: the cameras whose intrinsics hold at ``step``: every one before
+        ``cameras.intrinsics_from``, and those one image sees while :meth:`_lone_held`."""
+        if step < self.cfg.cameras.intrinsics_from:
+            return torch.ones_like(self.lone_cameras)
+        return self.lone_cameras.clone() if self._lone_held(step) else torch.zeros_like(self.lone_cameras)
 
     def _lone_held(self, step: int) -> bool:
         """Whether the intrinsics of cameras seen by one image hold at ``step``: for

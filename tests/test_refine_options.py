@@ -279,6 +279,19 @@ def test_a_camera_seen_by_one_image_keeps_its_intrinsics_until_the_lone_warmup(t
     assert not torch.equal(r.cams.camera_intrinsics().detach()[lone], K0[lone]), "held after its warm-up"
 
 
+def test_intrinsics_from_holds_every_cameras_intrinsics_not_the_poses(tmp_path_factory):
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=0", "cameras.intrinsics_from=4", "cameras.initial_ba=none"])
+    K0 = r.cams.camera_intrinsics().detach().clone()
+    pose0 = r.cams.pose_delta.detach().clone()
+    for step in range(4):
+        r.train_step(step, step)
+    assert torch.equal(r.cams.camera_intrinsics().detach(), K0), "the intrinsics moved before intrinsics_from"
+    assert not torch.equal(r.cams.pose_delta.detach(), pose0), "the poses were held too"
+    r.train_step(4, 4)
+    K = r.cams.camera_intrinsics().detach()
+    assert not torch.equal(K[:, :2], K0[:, :2]) and not torch.equal(K[:, 2:], K0[:, 2:]), "still held from intrinsics_from on"
+
+
 def test_a_lone_camera_holds_again_after_a_splat_restart(tmp_path_factory):
     """Fresh splats hold a one-image camera's intrinsics no better than the first seeds: they wait
     ``lone_camera_warmup`` steps again, though Adam's momentum from before would move them."""
