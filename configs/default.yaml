@@ -6,7 +6,10 @@
 # A config file is at most 1 MiB of UTF-8 YAML, nested at most 32 levels, without aliases (*name).
 
 data:
-  downscale: 4.0          # [1.0, 100.0] images are rendered at 1/downscale of full resolution
+  downscale: 0            # [0.0, 100.0] images are rendered at 1/downscale of full resolution (1 or more); 0 = auto: the
+                          # largest power of two leaving the largest camera min_long_side px or more (1920x1080: 4; 800x600: 2)
+  min_long_side: 400      # [1, 1000000] px, for downscale 0: fewer pixels cost accuracy (800x600 photos at 4, 200x150:
+                          # rotations and the photometric principal point 2x further off than at 2; docs/accuracy.md)
   cache_mb: 1024          # [0, 1048576] bound of the decoded-image cache, MiB
   max_images: 0           # [0, 1000000] use at most this many images; 0 = all
   reundistort: false      # re-undistort the photos about the refined intrinsics at each restart
@@ -75,11 +78,12 @@ cameras:
   polish_intrinsics: true # focal length and principal point move in the polish too
   lm_iterations: 2        # [0, 1000] at the end, Levenberg-Marquardt iterations on each image's pose, splats held; 0 = none
                           # (skipped when final_ba moves the poses: it would overwrite them)
-  final_ba: poses+focal   # then the poses (and focal lengths) re-adjusted to the model's own feature tracks:
+  final_ba: none          # at the end, the poses (and focal lengths) re-adjusted to the model's own feature tracks:
                           # a bundle adjustment, points triangulated from the cameras (never points3D), the
                           # principal points held where the photometric fit put them; none | poses | poses+focal |
-                          # all (the shared cameras' principal points free too);
-                          # not where most images have a camera of their own (their intrinsics are too loose)
+                          # all (the shared cameras' principal points free too); not where most images have a camera
+                          # of their own. none: with the tracks in the loss (track_weight) it only undoes the photos'
+                          # share (garden through SfM: rotation 0.049 deg without it, 0.096 with it; docs/accuracy.md)
   final_ba_splat_steps: 300  # [0, 1000000] splat-only steps after it, cameras held, so the splats fit the adjusted cameras
                           # (fox: 23.5 dB; 600 steps 23.7, 1200 23.9, each 300 about a minute on 2 cores)
   lone_pp_from_tracks: 1.0 # [0.0, 10000.0] with poses+focal: a camera one image alone sees (the others sharing theirs) takes its

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import errno
 import io
 import json
@@ -328,8 +329,11 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
 
     t_start = time.perf_counter()
     _check_out(out, [("model folder", Path(model)), ("images folder", Path(images))])
-    scene = Scene.load(model, images, downscale=cfg.data.downscale, cache_bytes=cfg.data.cache_mb << 20)
+    scene = Scene.load(model, images, downscale=cfg.data.downscale, cache_bytes=cfg.data.cache_mb << 20,
+                       min_long_side=cfg.data.min_long_side)
     scene.check_refinable()
+    if cfg.data.downscale == 0:  # auto: the run's config (config.yaml, the report) says what it chose
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, downscale=scene.downscale))
     refiner = None
 
     def on_signal(signum, _frame):  # before the loop runs there is nothing to save: stop now, cleaning up

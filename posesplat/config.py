@@ -113,7 +113,12 @@ def _f(default: Any = dataclasses.MISSING, lo: float | None = None, hi: float | 
 
 @dataclass
 class DataConfig:
-    downscale: float = _f(4.0, 1.0, 100.0)  # images are rendered at 1/downscale of full resolution
+    # images are rendered at 1/downscale of full resolution; 0 = auto: the largest power of two that
+    # leaves the model's largest camera at least `min_long_side` px on its long side (1920x1080 photos:
+    # 4; 800x600: 2). Too few pixels cost accuracy: 800x600 photos at 4 (200x150) leave the rotations
+    # 2x and the photometric principal point 2x further off than at 2 (benchmarks/sfm_truth.py)
+    downscale: float = _f(0.0, 0.0, 100.0)
+    min_long_side: int = _f(400, 1, 1_000_000)  # px, with downscale 0
     cache_mb: int = _f(1024, 0, 1 << 20)  # bound of the decoded-image cache
     max_images: int = _f(0, 0, 1_000_000)  # 0 = all
     # undistorted photos are re-made with the refined intrinsics at each splat restart and after the
@@ -121,7 +126,8 @@ class DataConfig:
     reundistort: bool = False
 
     def _check(self, c: _Checker) -> None:
-        pass
+        if 0 < self.downscale < 1:
+            c.fail("downscale", f"must be 0 (auto) or at least 1, got {self.downscale:g}")
 
 
 @dataclass
@@ -217,7 +223,7 @@ class CamerasConfig:
     # bundle adjustment with the points triangulated from the cameras and the principal points
     # held where the photometric fit put them (the tracks hardly pin those); none | poses | poses+focal.
     # When it moves the poses, the pose LM above is skipped: the adjustment would overwrite it
-    final_ba: Literal["none", "poses", "poses+focal", "all"] = "poses+focal"
+    final_ba: Literal["none", "poses", "poses+focal", "all"] = "none"
     final_ba_splat_steps: int = _f(300, 0, MAX_STEPS)  # splat-only steps after it, cameras held, so the splats fit them
     # with poses+focal: a camera that one image alone sees (the others sharing theirs) takes its
     # principal point from the tracks too where they pin it to this 1-sigma (full-resolution px) or

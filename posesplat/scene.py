@@ -58,6 +58,7 @@ __all__ = [
     "Scene",
     "detect_format",
     "load_model",
+    "auto_downscale",
     "downscaled_size",
     "scale_intrinsics",
     "pinhole_intrinsics",
@@ -146,6 +147,20 @@ def set_pinhole_intrinsics(camera: pycolmap.Camera, fx: float, fy: float, cx: fl
         params[fi[0]], params[fi[1]] = float(fx), float(fy)
     params[pi[0]], params[pi[1]] = float(cx), float(cy)
     camera.params = params
+
+
+def auto_downscale(sizes: Iterable[tuple[int, int]], min_long_side: int) -> float:
+    """The largest power of two (at most 64) that leaves the largest of the ``(width, height)``
+    sizes at least ``min_long_side`` px on its long side; 1 where it is smaller already.
+
+    >>> auto_downscale([(1920, 1080)], 400), auto_downscale([(800, 600)], 400), auto_downscale([(240, 180)], 400)
+    (4.0, 2.0, 1.0)
+    """
+    long_side = max((max(int(w), int(h)) for w, h in sizes), default=0)
+    s = 1
+    while s < 64 and long_side / (2 * s) >= min_long_side:
+        s *= 2
+    return float(s)
 
 
 def downscaled_size(width: int, height: int, downscale: float) -> tuple[int, int]:
@@ -1123,14 +1138,17 @@ class Scene:
     # --- construction ---------------------------------------------------------------------
     @classmethod
     def load(cls, model_path: str | os.PathLike, images_dir: str | os.PathLike, downscale: float = 1.0,
-             cache_bytes: int = 2 << 30, check_images: bool = True) -> "Scene":
-        """Load and validate a COLMAP model folder and its images folder.
+             cache_bytes: int = 2 << 30, check_images: bool = True, min_long_side: int = 400) -> "Scene":
+        """Load and validate a COLMAP model folder and its images folder; ``downscale`` 0 is
+        :func:`auto_downscale` of the model's cameras with ``min_long_side``.
 
         With ``check_images`` every image file must exist, be readable as an image and have its
         camera's size: a bad photo is reported now, naming it, rather than at the step that first
         loads it (sizes come from the file headers, so this reads little of each file).
         """
         rec, fmt = load_model(model_path)
+        if downscale == 0:
+            downscale = auto_downscale([(c.width, c.height) for c in rec.cameras.values()], min_long_side)
         scene = cls(rec, images_dir, downscale=downscale, model_format=fmt, model_path=model_path,
                     cache_bytes=cache_bytes, check_images=check_images)
         if check_images:
