@@ -69,3 +69,18 @@ def test_the_demo_improves_every_median_it_prints(tmp_path):
     ref = json.loads((tmp_path / "o" / "report.json").read_text())["against_reference"]
     for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px"):
         assert ref["after"][k]["median"] < ref["before"][k]["median"], k
+
+
+def test_an_auto_downscale_is_resolved_and_written_down(tmp_path, demo):
+    """data.downscale 0 renders at the power of two that data.min_long_side asks for, and the run's
+    config.yaml and checkpointed config say which (a resume resolves it alike)."""
+    import yaml
+
+    from posesplat import cli
+
+    out = tmp_path / "o"
+    assert cli.main_refine([str(demo / "sparse" / "0"), "--images", str(demo / "images"), "--out", str(out),
+                            "--quiet", "--no-rerun", "--set", "optim.steps=6", "--set", "cameras.warmup=2",
+                            "--set", "data.downscale=0", "--set", "data.min_long_side=100",
+                            "--set", "splats.densify_from=100", "--set", "optim.threads=1"]) == 0
+    assert yaml.safe_load((out / "config.yaml").read_text())["data"]["downscale"] == 2.0

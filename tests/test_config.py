@@ -57,7 +57,7 @@ def raises(match_all: list[str], fn, *args):
 def test_defaults():
     cfg = load_config(None)
     assert cfg == Config()
-    assert cfg.data.downscale == 4.0 and cfg.data.cache_mb == 1024 and cfg.data.max_images == 0
+    assert cfg.data.downscale == 0.0 and cfg.data.min_long_side == 400 and cfg.data.cache_mb == 1024 and cfg.data.max_images == 0
     assert cfg.splats.sh_degree == 3 and cfg.splats.strategy == "3dgs"
     assert cfg.splats.lr_shN == 1.25e-4 and cfg.splats.max_gaussians == 150000
     assert cfg.cameras.poses and cfg.cameras.focal and cfg.cameras.principal_point
@@ -487,3 +487,8 @@ def test_each_range_is_checked_at_both_ends(key):
         value = f"[{bad}]" if "list" in str(_hints(cls)[name]) else repr(bad)
         with pytest.raises(ConfigError, match=re.escape(f"'{key}") + r".* must be"):
             apply_overrides(Config(), [f"{key}={value}"])
+
+
+def test_a_downscale_between_0_and_1_is_refused_naming_auto():
+    raises(["data.downscale", "0 (auto)"], apply_overrides, load_config(None), ["data.downscale=0.5"])
+    assert apply_overrides(load_config(None), ["data.downscale=1"]).data.downscale == 1.0

@@ -179,7 +179,7 @@ def test_pose_lm_runs_once_after_the_loop_and_lands_in_the_report(tmp_path_facto
 
 def test_final_ba_adjusts_the_cameras_to_the_tracks_then_fits_the_splats_to_them(tmp_path_factory, monkeypatch):
     over = ["cameras.warmup=2", "optim.steps=8", "cameras.final_ba_splat_steps=5", "rerun.enabled=false",
-            "cameras.lm_iterations=1"]
+            "cameras.lm_iterations=1", "cameras.final_ba=poses+focal"]
     r = _demo_refiner(tmp_path_factory, over)
     calls, seen = [], {}
     monkeypatch.setattr(r, "lm_poses", lambda: calls.append("lm"))
@@ -324,7 +324,7 @@ def test_the_final_ba_takes_a_lone_cameras_principal_point_from_the_tracks(tmp_p
         "data.downscale=2", "optim.threads=1", "splats.densify_from=1000", "splats.densify_until=1000",
         "optim.coarse_to_fine=[1]", "cameras.warmup=2", "cameras.lone_camera_warmup=2", "optim.steps=8",
         "cameras.lm_iterations=0", "cameras.final_ba_splat_steps=0", "rerun.enabled=false",
-        f"cameras.lone_pp_from_tracks={limit}"])
+        "cameras.final_ba=poses+focal", f"cameras.lone_pp_from_tracks={limit}"])
     r = Refiner(scene, cfg)
     lone, shared = r.cams.camera_ids.index(2), r.cams.camera_ids.index(1)
     seen = _watch_adjust(r, lambda: r.cams.camera_intrinsics().detach().clone())
@@ -342,7 +342,8 @@ def test_the_final_ba_takes_a_lone_cameras_principal_point_from_the_tracks(tmp_p
 
 
 def test_no_restarts_nor_final_ba_where_most_images_have_a_camera_of_their_own(tmp_path_factory):
-    cfg = apply_overrides(load_config(None), ["data.downscale=2", "splats.restart_at=[6]", "optim.steps=12", "cameras.warmup=2"])
+    cfg = apply_overrides(load_config(None), ["data.downscale=2", "splats.restart_at=[6]", "optim.steps=12", "cameras.warmup=2",
+                                              "cameras.final_ba=poses+focal"])
     half = Refiner(_demo_with_lone_cameras(tmp_path_factory, count=8), cfg)  # 8 of 16
     most = Refiner(_demo_with_lone_cameras(tmp_path_factory, count=9), cfg)
     assert half.restart_steps == [6] and most.restart_steps == []
@@ -394,7 +395,7 @@ def test_final_ba_without_tracks_leaves_the_cameras_and_says_so(tmp_path_factory
     import posesplat.refine as refine_module
 
     r = _demo_refiner(tmp_path_factory, ["cameras.warmup=2", "optim.steps=6", "rerun.enabled=false",
-                                         "cameras.lm_iterations=0"])
+                                         "cameras.lm_iterations=0", "cameras.final_ba=poses+focal"])
     monkeypatch.setattr(refine_module, "retriangulated", lambda rec: pycolmap.Reconstruction())
     fits = []
     monkeypatch.setattr(r, "fit_splats", lambda steps: fits.append(steps))

@@ -519,3 +519,16 @@ def test_input_error_is_one_line():
     e = InputError("a/b.txt", "line one\nline two")
     assert str(e) == "a/b.txt: line one line two" and e.path == "a/b.txt"
     assert str(InputError("x\ny")) == "x y"
+
+
+def test_auto_downscale_leaves_at_least_min_long_side_pixels(tmp_path, demo):
+    from posesplat.scene import Scene, auto_downscale
+
+    assert auto_downscale([(1920, 1080)], 400) == 4.0  # 480 px; 8 would leave 240
+    assert auto_downscale([(800, 600)], 400) == 2.0 and auto_downscale([(800, 600)], 401) == 1.0
+    assert auto_downscale([(640, 480), (4000, 3000)], 400) == 8.0  # the largest camera
+    assert auto_downscale([(100, 80)], 400) == 1.0 and auto_downscale([(10**6, 10)], 1) == 64.0
+    # the demo's 240x180 camera: kept whole at 400 px, halved at 100
+    assert Scene.load(demo / "sparse" / "0", demo / "images", downscale=0).downscale == 1.0
+    scene = Scene.load(demo / "sparse" / "0", demo / "images", downscale=0, min_long_side=100)
+    assert scene.downscale == 2.0 and scene.cameras[1].render_width == 120
