@@ -67,11 +67,11 @@ cameras:
                           # (or from `warmup`, if later): only the splats hold such a focal length
   intrinsics_from: 0      # [0, 1000000] every camera's focal length and principal point hold before this step (the
                           # poses move from `warmup`): young splats drag them along directions the photos hardly pin; 0 = from the warm-up
-  lr_pose: 0.05           # [0.0, 1e9] Adam steps; with `condition`, in pixels a step moves the points
-  lr_focal: 0.1           # [0.0, 1e9]
-  lr_pp: 0.3              # [0.0, 1e9]
+  lr_pose: 0.2            # [0.0, 1e9] Adam steps; with `condition`, in full-resolution pixels a step moves the points
+  lr_focal: 0.4           # [0.0, 1e9]
+  lr_pp: 1.2              # [0.0, 1e9]
   intrinsics_momentum: 0.98  # [0.0, 0.9999] Adam beta1 of the focal and principal-point steps (shared, weakly observable)
-  condition: true         # scale steps so a unit step moves points ~1 px for every parameter
+  condition: true         # scale steps so a unit step moves points ~1 full-resolution px for every parameter
   lr_decay: 0.1           # (0.0, 1.0] final lr / initial lr of the exponential schedule, all groups
   polish_every: 0         # [0, 1000000] every N steps after the warm-up (and at the end): camera-only epochs, splats held; 0 = never
   polish_epochs: 3        # [1, 1000] epochs (every image once) of each polish, rates decaying 10x

@@ -51,6 +51,7 @@ DEMO_OVERRIDES = [
     "data.downscale=1", "optim.steps=900", "optim.coarse_to_fine=[2,1]", "cameras.warmup=150",
     "splats.sh_degree=1", "splats.densify_from=100", "splats.densify_until=600", "splats.init_scale=0.1",
     "splats.max_gaussians=40000", "splats.restart_at=[]", "cameras.final_ba=none", "run.checkpoint_every=0",
+    "cameras.lr_pose=0.05", "cameras.lr_focal=0.1", "cameras.lr_pp=0.3",  # its photos are small: finer steps
 ]
 
 

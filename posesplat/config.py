@@ -204,11 +204,14 @@ class CamerasConfig:
     # `warmup`): young splats drag the intrinsics along a direction the photos hardly pin (focal ~
     # depth, principal point ~ a common turn); 0 = from the warm-up
     intrinsics_from: int = _f(0, 0, MAX_STEPS)
-    lr_pose: float = _f(0.05, 0.0, MAX_LR)  # Adam step; with condition=true, in pixels of point motion
-    lr_focal: float = _f(0.1, 0.0, MAX_LR)
-    lr_pp: float = _f(0.3, 0.0, MAX_LR)
+    # Adam steps; with condition=true, in full-resolution pixels of point motion (so a run at another
+    # downscale takes steps of the same size in the photos: 800x600 photos at 2 with 4's working-pixel
+    # steps ended 2x further off in rotation, benchmarks/sfm_truth.py)
+    lr_pose: float = _f(0.2, 0.0, MAX_LR)
+    lr_focal: float = _f(0.4, 0.0, MAX_LR)
+    lr_pp: float = _f(1.2, 0.0, MAX_LR)
     intrinsics_momentum: float = _f(0.98, 0.0, 0.9999)  # Adam beta1 of the focal and principal-point steps
-    condition: bool = True  # scale steps so a unit step moves points ~1 px for every parameter
+    condition: bool = True  # scale steps so a unit step moves points ~1 full-resolution px for every parameter
     lr_decay: float = _f(0.1, 0.0, 1.0, lo_open=True)  # final lr / initial lr (exponential schedule), all groups
     # block steps: every N steps after the warm-up (and once at the end), `polish_epochs` epochs
     # of camera-only steps with the splats held, so the cameras reach the optimum of the current

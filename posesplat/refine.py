@@ -166,8 +166,8 @@ class Refiner:
         self.scene_scale = float(torch.linalg.norm(c0 - c0.mean(0), dim=1).max()) * 1.1 or 1.0
         self.scene_size = scene_scale(c0.numpy()) or 1.0  # median distance: the unit of errors
         if cfg.cameras.condition:
-            # a unit parameter step moves projected points by ~1 px at the working resolution
-            h = conditioning_hints(scene, downscale=scene.downscale)
+            # a unit parameter step moves projected points by ~1 px of the full-resolution photos
+            h = conditioning_hints(scene, downscale=1.0)
             inv = lambda v: 1.0 / max(float(v), 1e-12)
             self.cams.set_units(pose=[inv(h["translation"])] * 3 + [inv(h["rotation"])] * 3,
                                 focal=[inv(h["focal"])] * 2, pp=[inv(h["principal_point"])] * 2)
