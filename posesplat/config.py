@@ -344,7 +344,8 @@ class Config:
         return self
 
     def downscale_at(self, step: int) -> float:
-        """The total downscale (``data.downscale`` times the pyramid factor) in use at ``step``."""
+        """The total downscale (``data.downscale`` times the pyramid factor) in use at ``step``; 0 while
+        ``data.downscale`` is auto (a run resolves it from the model: :func:`posesplat.scene.auto_downscale`)."""
         return self.data.downscale * self.optim.pyramid_factor(step)
 
 

@@ -329,7 +329,7 @@ def test_pyramid_schedule():
     o = OptimConfig(steps=300, coarse_to_fine=[4, 2, 1], coarse_to_fine_switch=[50, 250])
     assert [o.pyramid_factor(s) for s in (49, 50, 249, 250)] == [4, 2, 2, 1]
     assert OptimConfig(coarse_to_fine=[1]).pyramid_levels() == [(0, 1)]
-    cfg = Config()
+    cfg = dataclasses.replace(Config(), data=dataclasses.replace(Config().data, downscale=4.0))
     assert cfg.downscale_at(0) == 8.0 and cfg.downscale_at(cfg.optim.steps - 1) == 4.0
 
 
