@@ -61,7 +61,8 @@ FOX_TRAIN = ["--set", "cameras.poses=false", "--set", "cameras.focal=false", "--
 # the tiny scene's runs: few steps (plumbing, not accuracy)
 TINY_SETS = ["data.downscale=1", "optim.steps=60", "cameras.warmup=10", "splats.restart_at=[]",
              "splats.densify_from=20", "splats.densify_until=40", "splats.densify_every=20",
-             "cameras.final_ba_splat_steps=10", "splats.sh_degree=0", "run.checkpoint_every=0"]
+             "cameras.final_ba_splat_steps=10", "splats.sh_degree=0", "run.checkpoint_every=0",
+             "cameras.lr_pose=0.05", "cameras.lr_focal=0.1", "cameras.lr_pp=0.3"]  # small photos: the demo's steps
 
 
 def _cli(*args: str) -> list[str]:

@@ -253,7 +253,8 @@ AFTER = ["--no-rerun", "--set", "cameras.warmup=5", "--set", "data.downscale=4",
          "--set", "optim.threads=1", "--set", "run.checkpoint_every=0"]
 PHASES = {
     "pose-LM": ("poses (LM)", ["--set", "cameras.final_ba=none", "--set", "cameras.lm_iterations=20"]),
-    "splats-after-the-adjustment": ("splats (cameras held)", ["--set", "cameras.final_ba_splat_steps=1500"]),
+    "splats-after-the-adjustment": ("splats (cameras held)", ["--set", "cameras.final_ba=poses+focal",
+                                                              "--set", "cameras.final_ba_splat_steps=1500"]),
 }
 
 

@@ -498,7 +498,8 @@ def _distorted_refiner(tmp_path_factory, overrides):
 
 def test_reundistort_remakes_the_photos_about_the_intrinsics_at_each_restart_and_after_the_adjustment(
         tmp_path_factory, monkeypatch):
-    over = ["cameras.warmup=2", "splats.restart_at=[6]", "optim.steps=10", "data.reundistort=true"]
+    over = ["cameras.warmup=2", "splats.restart_at=[6]", "optim.steps=10", "data.reundistort=true",
+            "cameras.final_ba=poses+focal"]
     r = _distorted_refiner(tmp_path_factory, over)
     cid = r.scene.images[0].camera_id
     model_K = r.scene.cameras[cid].full_intrinsics
