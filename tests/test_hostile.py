@@ -252,9 +252,9 @@ AFTER = ["--no-rerun", "--set", "cameras.warmup=5", "--set", "data.downscale=4",
          "--set", "splats.densify_from=5", "--set", "splats.densify_until=20", "--set", "splats.densify_every=5",
          "--set", "optim.threads=1", "--set", "run.checkpoint_every=0"]
 PHASES = {
-    "pose-LM": ("poses (LM)", ["--set", "cameras.final_ba=none", "--set", "cameras.lm_iterations=20"]),
+    "pose-LM": ("poses (LM)", ["--set", "cameras.final_ba=none", "--set", "cameras.lm_iterations=8"]),
     "splats-after-the-adjustment": ("splats (cameras held)", ["--set", "cameras.final_ba=poses+focal",
-                                                              "--set", "cameras.final_ba_splat_steps=1500"]),
+                                                              "--set", "cameras.final_ba_splat_steps=500"]),
 }
 
 
