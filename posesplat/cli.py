@@ -336,12 +336,16 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
     if cfg.data.downscale == 0:  # auto: the run's config (config.yaml, the report) says what it chose
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, downscale=scene.downscale))
     refiner = None
+    armed, deferred = [False], []
 
     def on_signal(signum, _frame):  # before the loop runs there is nothing to save: stop now, cleaning up
         _received.append(signum)
-        if refiner is None:
+        if refiner is not None:
+            refiner.request_stop()
+        elif armed[0]:
             raise KeyboardInterrupt
-        refiner.request_stop()
+        else:  # the staging folder is being made: stop once it is known, so the cleanup removes it
+            deferred.append(signum)
 
     stops = {signal.SIGINT, signal.SIGTERM}
     signal.pthread_sigmask(signal.SIG_BLOCK, stops)  # held until the cleanup below is armed
@@ -351,7 +355,12 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
         try:
             stage, made = _staging(out)
         finally:
+            # the mask holds this thread only: a thread of a library may take the signal meanwhile,
+            # and its Python handler then runs here before _staging returns (hence `deferred`)
             signal.pthread_sigmask(signal.SIG_UNBLOCK, stops)
+        armed[0] = True
+        if deferred:
+            raise KeyboardInterrupt
         update, phase, bar = _progress(cfg, quiet)
         logger = None
         if (rerun and cfg.rerun.enabled) or rerun_live:
