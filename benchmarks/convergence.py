@@ -59,8 +59,8 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=100)
     a = ap.parse_args()
     cfg = apply_overrides(load_config(a.config), a.overrides)
-    scene = Scene.load(a.model, a.images, downscale=cfg.data.downscale)
-    score = Scorer(scene, Scene.load(a.reference, a.images, downscale=cfg.data.downscale))
+    scene = Scene.load(a.model, a.images, downscale=cfg.data.downscale, min_long_side=cfg.data.min_long_side)
+    score = Scorer(scene, Scene.load(a.reference, a.images, downscale=scene.downscale))  # auto resolved once
     t0, psnrs = time.perf_counter(), []
 
     def on_step(refiner: Refiner, info: dict) -> None:

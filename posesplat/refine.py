@@ -459,7 +459,7 @@ class Refiner:
         ``cameras.intrinsics_from``, and those one image sees while :meth:`_lone_held`."""
         if step < self.cfg.cameras.intrinsics_from:
             return torch.ones_like(self.lone_cameras)
-        return self.lone_cameras.clone() if self._lone_held(step) else torch.zeros_like(self.lone_cameras)
+        return self.lone_cameras if self._lone_held(step) else torch.zeros_like(self.lone_cameras)
 
     def _lone_held(self, step: int) -> bool:
         """Whether the intrinsics of cameras seen by one image hold at ``step``: for

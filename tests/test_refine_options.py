@@ -7,17 +7,13 @@ import pytest
 import torch
 
 from benchmark_scripts import load_benchmark
+from conftest import demo_scene_dir
 from posesplat.config import apply_overrides, load_config
-from posesplat.demo import make_demo
 from posesplat.refine import Refiner
 from posesplat.scene import Scene
 
 
-def _demo_dir(tmp_path_factory):
-    demo = tmp_path_factory.getbasetemp() / "posesplat-demo-scene"
-    if not (demo / "sparse" / "0").is_dir():
-        make_demo(demo)
-    return demo
+_demo_dir = demo_scene_dir  # the session's shared demo folder (tests/conftest.py)
 
 
 def test_hold_means_until_keeps_the_splat_centres_then_lets_them_go(tmp_path_factory):
