@@ -53,7 +53,8 @@ T* opt_mut(Arr<T>& a) { return a.is_valid() ? a.data() : nullptr; }
 template <typename T>
 ProjectInputs<T> project_inputs(Arr<T> means, Arr<T> quats, Arr<T> scales, Arr<T> covars,
                                 Arr<T> opacities, Arr<T> sh, int sh_degree, Arr<T> viewmat,
-                                Arr<T> intrinsics, int width, int height, double near_plane) {
+                                Arr<T> intrinsics, int width, int height, double near_plane,
+                                bool antialiased) {
   check_shape(means, "means", {-1, 3});
   const int64_t n = means.shape(0);
   ProjectInputs<T> in;
@@ -88,6 +89,7 @@ ProjectInputs<T> project_inputs(Arr<T> means, Arr<T> quats, Arr<T> scales, Arr<T
   in.width = width;
   in.height = height;
   in.near_plane = T(near_plane);
+  in.antialiased = antialiased;
   return in;
 }
 
@@ -97,9 +99,10 @@ void bind_project(nb::module_& m) {
       "project_forward",
       [](Arr<T> means, Arr<T> quats, Arr<T> scales, Arr<T> covars, Arr<T> opacities, Arr<T> sh,
          int sh_degree, Arr<T> viewmat, Arr<T> intrinsics, int width, int height, double near_plane,
-         Arr<T> means2d, Arr<T> conics, Arr<T> colors, Arr<T> depths, Arr<T> extents, IArr radii) {
+         bool antialiased, Arr<T> means2d, Arr<T> conics, Arr<T> colors, Arr<T> depths, Arr<T> extents,
+         IArr radii, Arr<T> compensation) {
         auto in = project_inputs<T>(means, quats, scales, covars, opacities, sh, sh_degree, viewmat,
-                                    intrinsics, width, height, near_plane);
+                                    intrinsics, width, height, near_plane, antialiased);
         const int64_t n = in.n;
         check_shape(means2d, "means2d", {n, 2});
         check_shape(conics, "conics", {n, 3});
@@ -107,27 +110,30 @@ void bind_project(nb::module_& m) {
         check_shape(extents, "extents", {n, 2});
         check_shape(radii, "radii", {n});
         if (in.sh) check_shape(colors, "colors", {n, 3});
+        if (antialiased) check_shape(compensation, "compensation", {n});
         ProjectOutputs<T> out{means2d.data(), conics.data(), in.sh ? colors.data() : nullptr,
-                              depths.data(), extents.data(), radii.data()};
+                              depths.data(), extents.data(), radii.data(),
+                              antialiased ? compensation.data() : nullptr};
         nb::gil_scoped_release release;
         project_forward(in, out);
       },
       nb::arg("means"), nb::arg("quats").none(), nb::arg("scales").none(), nb::arg("covars").none(),
       nb::arg("opacities"), nb::arg("sh").none(), nb::arg("sh_degree"), nb::arg("viewmat"),
       nb::arg("intrinsics"), nb::arg("width"), nb::arg("height"), nb::arg("near_plane"),
-      nb::arg("means2d"), nb::arg("conics"), nb::arg("colors").none(), nb::arg("depths"),
-      nb::arg("extents"), nb::arg("radii"));
+      nb::arg("antialiased"), nb::arg("means2d"), nb::arg("conics"), nb::arg("colors").none(),
+      nb::arg("depths"), nb::arg("extents"), nb::arg("radii"), nb::arg("compensation").none());
   m.def(
       "project_backward",
       [](Arr<T> means, Arr<T> quats, Arr<T> scales, Arr<T> covars, Arr<T> opacities, Arr<T> sh,
          int sh_degree, Arr<T> viewmat, Arr<T> intrinsics, int width, int height, double near_plane,
-         IArr radii, Arr<T> g_means2d, Arr<T> g_conics, Arr<T> g_colors, Arr<T> g_depths,
-         Arr<T> d_means, Arr<T> d_quats, Arr<T> d_scales, Arr<T> d_covars, Arr<T> d_sh,
+         bool antialiased, IArr radii, Arr<T> g_means2d, Arr<T> g_conics, Arr<T> g_colors,
+         Arr<T> g_depths, Arr<T> g_compensation, Arr<T> d_means, Arr<T> d_quats, Arr<T> d_scales, Arr<T> d_covars, Arr<T> d_sh,
          Arr<T> d_viewmat, Arr<T> d_intrinsics) {
         auto in = project_inputs<T>(means, quats, scales, covars, opacities, sh, sh_degree, viewmat,
-                                    intrinsics, width, height, near_plane);
+                                    intrinsics, width, height, near_plane, antialiased);
         const int64_t n = in.n;
         check_shape(radii, "radii", {n});
+        if (g_compensation.is_valid()) check_shape(g_compensation, "grad compensation", {n});
         if (g_means2d.is_valid()) check_shape(g_means2d, "grad means2d", {n, 2});
         if (g_conics.is_valid()) check_shape(g_conics, "grad conics", {n, 3});
         if (g_colors.is_valid()) check_shape(g_colors, "grad colors", {n, 3});
@@ -144,6 +150,7 @@ void bind_project(nb::module_& m) {
         g.g_conics = opt(g_conics);
         g.g_colors = opt(g_colors);
         g.g_depths = opt(g_depths);
+        g.g_compensation = opt(g_compensation);
         g.radii = radii.data();
         g.means = opt_mut(d_means);
         g.quats = in.covars ? nullptr : opt_mut(d_quats);
@@ -158,8 +165,9 @@ void bind_project(nb::module_& m) {
       nb::arg("means"), nb::arg("quats").none(), nb::arg("scales").none(), nb::arg("covars").none(),
       nb::arg("opacities"), nb::arg("sh").none(), nb::arg("sh_degree"), nb::arg("viewmat"),
       nb::arg("intrinsics"), nb::arg("width"), nb::arg("height"), nb::arg("near_plane"),
-      nb::arg("radii"), nb::arg("g_means2d").none(), nb::arg("g_conics").none(),
-      nb::arg("g_colors").none(), nb::arg("g_depths").none(), nb::arg("d_means").none(),
+      nb::arg("antialiased"), nb::arg("radii"), nb::arg("g_means2d").none(), nb::arg("g_conics").none(),
+      nb::arg("g_colors").none(), nb::arg("g_depths").none(), nb::arg("g_compensation").none(),
+      nb::arg("d_means").none(),
       nb::arg("d_quats").none(), nb::arg("d_scales").none(), nb::arg("d_covars").none(),
       nb::arg("d_sh").none(), nb::arg("d_viewmat").none(), nb::arg("d_intrinsics").none());
 }

@@ -156,6 +156,7 @@ struct Proj {
   bool clamp_x, clamp_y;
   D J[2][3];
   D a, b, c, det, A, B, C;
+  D det0, comp;  // det of S2 without the blur; the antialiased opacity factor (1 otherwise)
   D mx, my;
   D ex, ey;
 };
@@ -169,8 +170,8 @@ void project_one(const ProjectInputs<T>& in, const Camera& cam, int64_t i, Proj&
     P.pc[r] = cam.R[r][0] * p[0] + cam.R[r][1] * p[1] + cam.R[r][2] * p[2] + cam.t[r];
   const D z = P.pc[2];
   if (!(z >= D(in.near_plane))) return;  // also rejects NaN
-  const D o = in.opacities[i];
-  if (!(o >= kAlphaMin)) return;         // can never reach alpha 1/255
+  D o = in.opacities[i];
+  if (!(o >= kAlphaMin)) return;         // can never reach alpha 1/255 (the factor is <= 1)
   world_cov(in, i, P.S3, P.M, P.n, P.qn, P.Rq);
   D tmp[3][3];
   mul3(cam.R, P.S3, tmp);
@@ -193,6 +194,15 @@ void project_one(const ProjectInputs<T>& in, const Camera& cam, int64_t i, Proj&
   P.c = s2(1, 1) + kCov2dBlur;
   P.det = P.a * P.c - P.b * P.b;
   if (!(P.det > 0)) return;
+  P.comp = 1;
+  if (in.antialiased) {
+    const D a0 = P.a - kCov2dBlur, c0 = P.c - kCov2dBlur;
+    P.det0 = a0 * c0 - P.b * P.b;
+    if (!(P.det0 > 0)) return;  // a degenerate footprint has no weight left
+    P.comp = std::sqrt(P.det0 / P.det);
+    o *= P.comp;
+    if (!(o >= kAlphaMin)) return;
+  }
   P.A = P.c / P.det;
   P.B = -P.b / P.det;
   P.C = P.a / P.det;
@@ -234,6 +244,7 @@ void project_forward(const ProjectInputs<T>& in, const ProjectOutputs<T>& out) {
         out.means2d[2 * i] = out.means2d[2 * i + 1] = 0;
         out.conics[3 * i] = out.conics[3 * i + 1] = out.conics[3 * i + 2] = 0;
         out.extents[2 * i] = out.extents[2 * i + 1] = 0;
+        if (out.compensation) out.compensation[i] = 0;
         if (out.colors) out.colors[3 * i] = out.colors[3 * i + 1] = out.colors[3 * i + 2] = 0;
         continue;
       }
@@ -245,6 +256,7 @@ void project_forward(const ProjectInputs<T>& in, const ProjectOutputs<T>& out) {
       out.extents[2 * i] = P.ex;
       out.extents[2 * i + 1] = P.ey;
       out.radii[i] = int32_t(std::ceil(std::max(D(T(P.ex)), D(T(P.ey)))));
+      if (out.compensation) out.compensation[i] = P.comp;
       if (out.colors) {
         D d[3], len, basis[16];
         view_dir(cam, P.p, d, len);
@@ -319,9 +331,17 @@ void project_backward(const ProjectInputs<T>& in, const ProjectGrads<T>& g) {
       const D gB = g.g_conics ? g.g_conics[3 * i + 1] : D(0);
       const D gC = g.g_conics ? g.g_conics[3 * i + 2] : D(0);
       const D A = P.A, B = P.B, C = P.C;
-      const D ga = -A * A * gA - A * B * gB - B * B * gC;
-      const D gb = -2 * A * B * gA - (A * C + B * B) * gB - 2 * B * C * gC;
-      const D gc2 = -B * B * gA - B * C * gB - C * C * gC;
+      D ga = -A * A * gA - A * B * gB - B * B * gC;
+      D gb = -2 * A * B * gA - (A * C + B * B) * gB - 2 * B * C * gC;
+      D gc2 = -B * B * gA - B * C * gB - C * C * gC;
+      if (in.antialiased && g.g_compensation) {
+        // comp = sqrt(det0 / det): d log comp = (d det0 / det0 - d det / det) / 2
+        const D h = g.g_compensation[i] * P.comp / 2;
+        const D a0 = P.a - kCov2dBlur, c0 = P.c - kCov2dBlur;
+        ga += h * (c0 / P.det0 - P.c / P.det);
+        gc2 += h * (a0 / P.det0 - P.a / P.det);
+        gb += h * (-2 * P.b / P.det0 + 2 * P.b / P.det);
+      }
       const D G2[2][2] = {{ga, gb / 2}, {gb / 2, gc2}};
       // S2 = J Sc J^D: dSc = J^D G J, dJ = 2 G J Sc
       D GSc[3][3];

@@ -19,6 +19,9 @@ struct ProjectInputs {
   const T* intrinsics = nullptr; // [4] fx, fy, cx, cy (pixels)
   int width = 0, height = 0;
   T near_plane = T(0.01);
+  // opacity times sqrt(det S2 / det(S2 + blur I)) (Mip-Splatting's 2D filter): the blur keeps a
+  // Gaussian's integrated weight, so a render at 1/s the size is close to an area-downsampled one
+  bool antialiased = false;
 };
 
 template <typename T>
@@ -29,6 +32,7 @@ struct ProjectOutputs {
   T* depths = nullptr;    // [N] camera z
   T* extents = nullptr;   // [N,2] half extents of the alpha >= 1/255 footprint (pixels)
   int32_t* radii = nullptr;  // [N] screen radius, 0 when culled
+  T* compensation = nullptr;  // [N] the antialiased opacity factor (only when antialiased), 0 when culled
 };
 
 template <typename T>
@@ -41,6 +45,7 @@ struct ProjectGrads {
   const T* g_conics = nullptr;   // [N,3]
   const T* g_colors = nullptr;   // [N,3]
   const T* g_depths = nullptr;   // [N]
+  const T* g_compensation = nullptr;  // [N] (antialiased only)
   const int32_t* radii = nullptr;  // [N] from the forward
   // outgoing (null = not wanted)
   T* means = nullptr;      // [N,3]

@@ -56,7 +56,7 @@ class Projection:
             zero where culled.
         depths: [N] camera z of every Gaussian (culled ones included), world units.
         colors: [N, 3] RGB colour (the input, or evaluated SH, >= 0).
-        opacities: [N] the input opacities.
+        opacities: [N] the input opacities (antialiased: times the compensation, zero where culled).
         extents: [N, 2] (ex, ey) half extents of the footprint box in pixels, no grad, zero where
             culled.
         radii: [N] int32 ``ceil(max(ex, ey))``, zero where culled.
@@ -228,6 +228,7 @@ def project(
     covars: torch.Tensor | None = None,
     sh_degree: int | None = None,
     near: float = NEAR_PLANE,
+    antialiased: bool = False,
 ) -> Projection:
     """Project N Gaussians into a ``width`` x ``height`` image (docs/renderer.md, "Projection").
 
@@ -243,6 +244,8 @@ def project(
         covars: [N,6] world covariance upper triangle (xx, xy, xz, yy, yz, zz), instead of quats+scales.
         sh_degree: SH degree used (<= the degree K allows); None: the degree K allows.
         near: near plane in camera z; a Gaussian with z < near is culled.
+        antialiased: opacities times sqrt(det S2 / det(S2 + blur I)), S2 the 2D covariance
+            before the blur (docs/renderer.md, "Antialiased").
 
     Returns:
         A :class:`Projection`; all float outputs are differentiable except ``extents``.
@@ -283,11 +286,17 @@ def project(
     det_safe = torch.where(ok_det, det, torch.ones_like(det))
     conics = torch.stack([c / det_safe, -b / det_safe, a / det_safe], -1)
     means2d = torch.stack([fx * u + cx, fy * v + cy], -1)  # unclamped u, v
+    alphas = opacities
+    if antialiased:  # the blur keeps the Gaussian's weight: opacity x sqrt(det S2 / det(S2 + blur I))
+        det0 = cov2[:, 0, 0] * cov2[:, 1, 1] - cov2[:, 0, 1] ** 2
+        ok_det = ok_det & (det0 > 0) & (opacities >= ALPHA_MIN)
+        ratio = torch.where(ok_det, det0 / det_safe, torch.ones_like(det))
+        alphas = opacities * torch.sqrt(ratio)
 
     # Opacity-aware footprint: alpha >= 1/255 exactly inside d^T Q d <= q, q = 2 ln(255 o).
     with torch.no_grad():
-        ok_opacity = opacities >= ALPHA_MIN
-        q = 2.0 * torch.log(255.0 * torch.where(ok_opacity, opacities, torch.ones_like(opacities)))
+        ok_opacity = alphas >= ALPHA_MIN
+        q = 2.0 * torch.log(255.0 * torch.where(ok_opacity, alphas, torch.ones_like(alphas)))
         extents = torch.stack([torch.sqrt(q * a), torch.sqrt(q * c)], -1)
         drawable = in_front & ok_det & ok_opacity
         _, nonempty = _footprint_boxes(torch.where(drawable[:, None], means2d, 0.0), extents, width, height)
@@ -297,6 +306,8 @@ def project(
 
     means2d = torch.where(valid[:, None], means2d, torch.zeros_like(means2d))
     conics = torch.where(valid[:, None], conics, torch.zeros_like(conics))
+    if antialiased:
+        alphas = torch.where(valid, alphas, torch.zeros_like(alphas))
 
     if degree is None:
         rgb = colors
@@ -313,7 +324,7 @@ def project(
         conics=conics,
         depths=z,
         colors=rgb,
-        opacities=opacities,
+        opacities=alphas,
         extents=extents,
         radii=radii,
         valid=valid,
@@ -516,6 +527,7 @@ def render(
     covars: torch.Tensor | None = None,
     sh_degree: int | None = None,
     near: float = NEAR_PLANE,
+    antialiased: bool = False,
 ) -> RenderOutput:
     """Render N Gaussians with the renderer of docs/renderer.md, in plain PyTorch.
 
@@ -530,7 +542,7 @@ def render(
         _check_tensor("background", background, (3,), means.dtype, means.device)
     proj = project(
         means, quats, scales, opacities, colors, viewmat, intrinsics, width, height,
-        covars=covars, sh_degree=sh_degree, near=near,
+        covars=covars, sh_degree=sh_degree, near=near, antialiased=antialiased,
     )  # fmt: skip
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()  # densification reads out.means2d.grad after backward

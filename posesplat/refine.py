@@ -322,7 +322,7 @@ class Refiner:
             V, K = self.cams.viewmats0[index], self.scene.intrinsics(index, size=(w, h))
         degree = self.splats.sh_degree if sh_degree is None else sh_degree
         out = render(*self.splats.render_args(), V.float().contiguous(), K.float().contiguous(), w, h,
-                     self.background, sh_degree=degree)
+                     self.background, sh_degree=degree, antialiased=self.cfg.splats.antialiased)
         img = out.image
         if self.exposure is not None:
             E = self.exposure[index] + torch.eye(3, 4)

@@ -65,7 +65,7 @@ class _Project(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means, quats, scales, covars, opacities, sh, viewmat, intrinsics,
-                width, height, sh_degree, near):
+                width, height, sh_degree, near, antialiased):
         n = means.shape[0]
         means2d = _empty(n, 2, like=means)
         conics = _empty(n, 3, like=means)
@@ -73,19 +73,21 @@ class _Project(torch.autograd.Function):
         depths = _empty(n, like=means)
         extents = _empty(n, 2, like=means)
         radii = torch.empty(n, dtype=torch.int32)
+        comp = _empty(n, like=means) if antialiased else means.new_empty(0)
         _C.project_forward(
             _raw(means), _raw(quats), _raw(scales), _raw(covars), _raw(opacities), _raw(sh),
-            sh_degree, _raw(viewmat), _raw(intrinsics), width, height, near,
-            means2d, conics, colors if sh is not None else None, depths, extents, radii)
+            sh_degree, _raw(viewmat), _raw(intrinsics), width, height, near, antialiased,
+            means2d, conics, colors if sh is not None else None, depths, extents, radii,
+            comp if antialiased else None)
         ctx.save_for_backward(means, quats, scales, covars, opacities, sh, viewmat, intrinsics, radii)
-        ctx.config = (width, height, sh_degree, near)
+        ctx.config = (width, height, sh_degree, near, antialiased)
         ctx.mark_non_differentiable(extents, radii)
-        return means2d, conics, colors, depths, extents, radii
+        return means2d, conics, colors, depths, extents, radii, comp
 
     @staticmethod
-    def backward(ctx, g_means2d, g_conics, g_colors, g_depths, _g_extents, _g_radii):
+    def backward(ctx, g_means2d, g_conics, g_colors, g_depths, _g_extents, _g_radii, g_comp):
         means, quats, scales, covars, opacities, sh, viewmat, intrinsics, radii = ctx.saved_tensors
-        width, height, sh_degree, near = ctx.config
+        width, height, sh_degree, near, antialiased = ctx.config
         need = ctx.needs_input_grad
 
         def out(i, t):
@@ -97,10 +99,10 @@ class _Project(torch.autograd.Function):
             g_colors = None
         _C.project_backward(
             _raw(means), _raw(quats), _raw(scales), _raw(covars), _raw(opacities), _raw(sh),
-            sh_degree, _raw(viewmat), _raw(intrinsics), width, height, near, radii,
+            sh_degree, _raw(viewmat), _raw(intrinsics), width, height, near, antialiased, radii,
             _contig(g_means2d), _contig(g_conics), _contig(g_colors), _contig(g_depths),
-            d[0], d[1], d[2], d[3], d[5], d[6], d[7])
-        return (*d, None, None, None, None)
+            _contig(g_comp) if antialiased else None, d[0], d[1], d[2], d[3], d[5], d[6], d[7])
+        return (*d, None, None, None, None, None)
 
 
 class _Rasterize(torch.autograd.Function):
@@ -158,6 +160,7 @@ def render(
     covars: Optional[torch.Tensor] = None,
     sh_degree: Optional[int] = None,
     near: float = NEAR_PLANE,
+    antialiased: bool = False,
 ) -> RenderOutput:
     """Render Gaussians into one pinhole camera, differentiably, on the CPU.
 
@@ -174,6 +177,10 @@ def render(
         covars: [N,6] world covariances (xx, xy, xz, yy, yz, zz) in place of quats and scales.
         sh_degree: SH degree to use (<= what K allows); None: the degree K allows.
         near: near plane (camera z); Gaussians whose centre is nearer are culled.
+        antialiased: scale each opacity by sqrt(det S2 / det(S2 + 0.3 I)) (S2: the 2D covariance
+            before the 0.3 px^2 blur), so the blur keeps a Gaussian's weight and a render at 1/s
+            the size is close to the full-size render area-downsampled (Mip-Splatting's 2D filter,
+            gsplat's ``rasterize_mode="antialiased"``); False: the classic 3DGS blur.
 
     Returns:
         RenderOutput with image [H,W,3], alpha [H,W], radii [N] int32, means2d [N,2] (pixels;
@@ -223,12 +230,13 @@ def render(
         if not 0 <= degree <= max_degree:
             raise ValueError(f"sh_degree {degree} needs {(degree + 1) ** 2} coefficients, colors has {colors.shape[1]}")
 
-    means2d, conics, sh_colors, depths, extents, radii = _Project.apply(
+    means2d, conics, sh_colors, depths, extents, radii, comp = _Project.apply(
         means, quats, scales, covars, opacities, sh, viewmat, intrinsics, width, height, degree,
-        float(near))
+        float(near), bool(antialiased))
     rgb_colors = colors if rgb else sh_colors
     if means2d.requires_grad:
         means2d.retain_grad()
+    alphas = opacities * comp if antialiased else opacities
     image, t_final = _Rasterize.apply(
-        means2d, conics, rgb_colors, opacities, background, extents, depths, radii, width, height)
+        means2d, conics, rgb_colors, alphas, background, extents, depths, radii, width, height)
     return RenderOutput(image=image, alpha=1.0 - t_final, radii=radii, means2d=means2d, depths=depths)
