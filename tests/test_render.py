@@ -90,7 +90,7 @@ def _small(seed, n=6, sh=None, w=13, h=11):
     return s
 
 
-def _gradcheck_render(s, keys, bg=None, covars=False):
+def _gradcheck_render(s, keys, bg=None, covars=False, **render_kw):
     inputs = [s[k].detach().clone().requires_grad_(True) for k in keys]
 
     def f(*xs):
@@ -98,9 +98,9 @@ def _gradcheck_render(s, keys, bg=None, covars=False):
         d.update(zip(keys, xs))
         if covars:
             out = posesplat.render(d["means"], None, None, d["opacities"], d["colors"], d["viewmat"],
-                                   d["intrinsics"], d["width"], d["height"], bg, covars=d["covars"])
+                                   d["intrinsics"], d["width"], d["height"], bg, covars=d["covars"], **render_kw)
         else:
-            out = posesplat.render(*args_of(d, bg))
+            out = posesplat.render(*args_of(d, bg), **render_kw)
         return out.image, out.alpha
 
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
@@ -131,12 +131,12 @@ def test_gradcheck_covariance_variant():
     del R
 
 
-def _project(s, sh_degree):
+def _project(s, sh_degree, antialiased=False):
     def f(means, quats, scales, viewmat, intrinsics, sh):
-        m2, con, col, dep, _, _ = _Project.apply(means, quats, scales, None, s["opacities"], sh,
-                                                 viewmat, intrinsics, s["width"], s["height"],
-                                                 sh_degree, 0.01)
-        return m2, con, col, dep
+        m2, con, col, dep, _, _, comp = _Project.apply(means, quats, scales, None, s["opacities"], sh,
+                                                       viewmat, intrinsics, s["width"], s["height"],
+                                                       sh_degree, 0.01, antialiased)
+        return m2, con, col, dep, comp
     return f
 
 
