@@ -33,6 +33,7 @@ nanobind_add_module(_C NB_STATIC NOSTRIP
   csrc/project.cpp
   csrc/binning.cpp
   csrc/rasterize.cpp
+  csrc/ssim.cpp
   csrc/threads.cpp)
 target_include_directories(_C PRIVATE csrc)
 target_link_libraries(_C PRIVATE Threads::Threads)

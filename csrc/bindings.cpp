@@ -16,6 +16,7 @@
 #include "conventions.h"
 #include "project.h"
 #include "rasterize.h"
+#include "ssim.h"
 #include "threads.h"
 
 namespace nb = nanobind;
@@ -268,6 +269,39 @@ void bind_raster(nb::module_& m) {
       nb::arg("d_opacities"), nb::arg("d_background").none());
 }
 
+template <typename T>
+void bind_ssim(nb::module_& m) {
+  m.def(
+      "ssim_forward",
+      [](Arr<T> x, Arr<T> y, Arr<T> map, Arr<T> moments) {
+        check_shape(x, "x", {-1, -1, -1});
+        const int64_t H = x.shape(0), W = x.shape(1), C = x.shape(2);
+        check_shape(y, "y", {H, W, C});
+        check_shape(map, "map", {H, W, C});
+        check_shape(moments, "moments", {H, W, C, 5});
+        if (H <= kSsimWindow / 2 || W <= kSsimWindow / 2)
+          throw std::invalid_argument("ssim: the image must be larger than 5x5 (the window's reflect padding)");
+        nb::gil_scoped_release release;
+        ssim_forward(x.data(), y.data(), H, W, C, map.data(), moments.data());
+      },
+      nb::arg("x"), nb::arg("y"), nb::arg("map"), nb::arg("moments"));
+  m.def(
+      "ssim_backward",
+      [](Arr<T> x, Arr<T> y, Arr<T> moments, Arr<T> g_map, Arr<T> g_x) {
+        check_shape(x, "x", {-1, -1, -1});
+        const int64_t H = x.shape(0), W = x.shape(1), C = x.shape(2);
+        check_shape(y, "y", {H, W, C});
+        check_shape(moments, "moments", {H, W, C, 5});
+        check_shape(g_map, "grad map", {H, W, C});
+        check_shape(g_x, "g_x", {H, W, C});
+        if (H <= kSsimWindow / 2 || W <= kSsimWindow / 2)
+          throw std::invalid_argument("ssim: the image must be larger than 5x5 (the window's reflect padding)");
+        nb::gil_scoped_release release;
+        ssim_backward(x.data(), y.data(), H, W, C, moments.data(), g_map.data(), g_x.data());
+      },
+      nb::arg("x"), nb::arg("y"), nb::arg("moments"), nb::arg("g_map"), nb::arg("g_x"));
+}
+
 }  // namespace
 
 NB_MODULE(_C, m) {
@@ -281,6 +315,8 @@ NB_MODULE(_C, m) {
   bind_project<double>(m);
   bind_raster<float>(m);
   bind_raster<double>(m);
+  bind_ssim<float>(m);
+  bind_ssim<double>(m);
   m.def("set_num_threads", &set_num_threads, nb::arg("n"), "Threads used by the kernels");
   m.def("get_num_threads", &num_threads);
   m.attr("TILE_SIZE") = kTile;

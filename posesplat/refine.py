@@ -28,6 +28,8 @@ from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_err
                       with_cameras)
 from .render import render, set_num_threads
 from .scene import Scene, image_pose, pinhole_intrinsics, points3d
+from .ssim import WINDOW as _SSIM_WINDOW
+from .ssim import ssim_map
 from .tracks import (TrackTerm, adjust_everything, adjust_to_tracks, focal_lengths, lone_camera_ids, principal_points,
                      principal_points_from_tracks, retriangulated)
 
@@ -49,21 +51,16 @@ class RefineResult:
     report: dict = field(default_factory=dict)
 
 
-_SSIM_WINDOW = 11
-
-
 def _weighted_mean(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Mean of x [H,W,C] with per-pixel weights [H,W,1]."""
     return (x * weights).sum() / (weights.sum() * x.shape[-1])
 
 
 def _ssim(a: torch.Tensor, b: torch.Tensor, weights: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """Mean SSIM of two [H,W,3] images (kornia, 11x11 Gaussian window); with ``weights`` [H,W,1]
-    the weighted mean of its map."""
-    from kornia.metrics import ssim
-
-    m = ssim(a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None], _SSIM_WINDOW)
-    return m.mean() if weights is None else _weighted_mean(m[0].permute(1, 2, 0), weights)
+    """Mean SSIM of a render ``a`` against its target ``b``, both [H,W,3] (kornia's, 11x11 Gaussian
+    window, in C++: posesplat.ssim); with ``weights`` [H,W,1] the weighted mean of its map."""
+    m = ssim_map(a, b.detach())
+    return m.mean() if weights is None else _weighted_mean(m, weights)
 
 
 def _pyramid_level(factor: int) -> Optional[int]:
