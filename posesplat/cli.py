@@ -532,6 +532,21 @@ def _print_comparison(report: dict) -> None:
     print("\n".join(lines))
 
 
+def demo_scene() -> Path:
+    """The demo scene's folder (sparse/0, images, reference/0), built once into the temp folder."""
+    import hashlib
+
+    from . import demo
+
+    # keyed by the generator's source, so a changed demo is never served stale
+    tag = hashlib.sha256(Path(demo.__file__).read_bytes()).hexdigest()[:12]
+    scene_dir = Path(tempfile.gettempdir()) / f"posesplat-demo-scene-{tag}"
+    if not (scene_dir / "sparse" / "0").is_dir():
+        print(f"building the demo scene in {scene_dir} ...", file=sys.stderr)
+        demo.make_demo(scene_dir)
+    return scene_dir
+
+
 def main_refine(argv: Sequence[str]) -> int:
     from .config import apply_overrides, load_config
     from .refine import Interrupted
@@ -543,20 +558,9 @@ def main_refine(argv: Sequence[str]) -> int:
         overrides = list(a.overrides)
         reference, base = None, None
         if a.demo:
-            from .demo import make_demo
-
             out = Path(os.path.normpath(a.out or "out/demo"))
             _check_out(out)
-            import hashlib
-
-            from . import demo
-
-            # keyed by the generator's source, so a changed demo is never served stale
-            tag = hashlib.sha256(Path(demo.__file__).read_bytes()).hexdigest()[:12]
-            scene_dir = Path(tempfile.gettempdir()) / f"posesplat-demo-scene-{tag}"
-            if not (scene_dir / "sparse" / "0").is_dir():
-                print(f"building the demo scene in {scene_dir} ...", file=sys.stderr)
-                make_demo(scene_dir)
+            scene_dir = demo_scene()
             model, images, reference = scene_dir / "sparse" / "0", scene_dir / "images", scene_dir / "reference" / "0"
             # the demo's settings replace the defaults; a --config file and --set go over them
             base = apply_overrides(load_config(None), DEMO_OVERRIDES)
