@@ -278,7 +278,7 @@ void bind_ssim(nb::module_& m) {
         const int64_t H = x.shape(0), W = x.shape(1), C = x.shape(2);
         check_shape(y, "y", {H, W, C});
         check_shape(map, "map", {H, W, C});
-        check_shape(moments, "moments", {H, W, C, 5});
+        check_shape(moments, "moments", {5, H, W, C});
         if (H <= kSsimWindow / 2 || W <= kSsimWindow / 2)
           throw std::invalid_argument("ssim: the image must be larger than 5x5 (the window's reflect padding)");
         nb::gil_scoped_release release;
@@ -291,7 +291,7 @@ void bind_ssim(nb::module_& m) {
         check_shape(x, "x", {-1, -1, -1});
         const int64_t H = x.shape(0), W = x.shape(1), C = x.shape(2);
         check_shape(y, "y", {H, W, C});
-        check_shape(moments, "moments", {H, W, C, 5});
+        check_shape(moments, "moments", {5, H, W, C});
         check_shape(g_map, "grad map", {H, W, C});
         check_shape(g_x, "g_x", {H, W, C});
         if (H <= kSsimWindow / 2 || W <= kSsimWindow / 2)

@@ -10,6 +10,7 @@ namespace {
 
 constexpr int kR = kSsimWindow / 2;
 constexpr double kC1 = 0.01 * 0.01, kC2 = 0.03 * 0.03, kEps = 1e-12;  // kornia's, max_val 1
+constexpr int64_t kRows = 4;  // rows per parallel work item
 
 struct Window {
   double w[kSsimWindow];
@@ -29,8 +30,7 @@ inline int64_t reflect(int64_t i, int64_t n) { return i < 0 ? -i : (i >= n ? 2 *
 // For each input index i of a line of n, the (output index, weight) pairs of the reflect-padded
 // filter that read it: the filter's adjoint as a gather, so every output sums in a fixed order.
 struct Adjoint {
-  std::vector<int64_t> start;   // [n+1]
-  std::vector<int64_t> source;  // output indices
+  std::vector<int64_t> start, source;
   std::vector<double> weight;
   Adjoint(int64_t n, const Window& win) : start(n + 1, 0) {
     std::vector<std::vector<std::pair<int64_t, double>>> lists(n);
@@ -46,48 +46,72 @@ struct Adjoint {
   }
 };
 
+// out[c] = sum_k w[k] in[reflect(c + k - R)] along a row of W pixels of C channels (flat index
+// c * C + ch). In the interior the taps are plain offsets: a loop over the row that vectorises.
+void blur_row(const double* in, double* out, int64_t W, int64_t C, const Window& win) {
+  const int64_t n = W * C;
+  for (int64_t j = 0; j < n; ++j) out[j] = 0;
+  const int64_t lo = std::min<int64_t>(kR, W), hi = std::max<int64_t>(lo, W - kR);
+  for (int k = 0; k < kSsimWindow; ++k) {
+    const double w = win.w[k];
+    const int64_t off = (k - kR) * C;
+    for (int64_t j = lo * C; j < hi * C; ++j) out[j] += w * in[j + off];
+  }
+  for (int64_t c = 0; c < W; ++c) {
+    if (c >= lo && c < hi) continue;
+    for (int64_t ch = 0; ch < C; ++ch) {
+      double acc = 0;
+      for (int k = 0; k < kSsimWindow; ++k) acc += win.w[k] * in[reflect(c + k - kR, W) * C + ch];
+      out[c * C + ch] = acc;
+    }
+  }
+}
+
 }  // namespace
 
 template <typename T>
 void ssim_forward(const T* x, const T* y, int64_t H, int64_t W, int64_t C, T* map, T* moments) {
   const Window win;
-  const int64_t rowlen = W * C * 5;
-  std::vector<T> horiz(size_t(H) * rowlen);
-  // horizontal pass: the 5 moments of each pixel, blurred along its row
-  parallel_for(H, 8, [&](int64_t b, int64_t e) {
-    for (int64_t r = b; r < e; ++r)
-      for (int64_t c = 0; c < W; ++c)
-        for (int64_t ch = 0; ch < C; ++ch) {
-          double acc[5] = {0, 0, 0, 0, 0};
-          for (int k = 0; k < kSsimWindow; ++k) {
-            const int64_t j = (r * W + reflect(c + k - kR, W)) * C + ch;
-            const double a = x[j], bb = y[j], w = win.w[k];
-            acc[0] += w * a;
-            acc[1] += w * bb;
-            acc[2] += w * (a * a);
-            acc[3] += w * (bb * bb);
-            acc[4] += w * (a * bb);
-          }
-          T* h = horiz.data() + r * rowlen + (c * C + ch) * 5;
-          for (int q = 0; q < 5; ++q) h[q] = T(acc[q]);
-        }
-  });
-  // vertical pass, then the map
-  parallel_for(H, 8, [&](int64_t b, int64_t e) {
-    for (int64_t r = b; r < e; ++r)
-      for (int64_t c = 0; c < W * C; ++c) {
-        double m[5] = {0, 0, 0, 0, 0};
-        for (int k = 0; k < kSsimWindow; ++k) {
-          const T* h = horiz.data() + reflect(r + k - kR, H) * rowlen + c * 5;
-          for (int q = 0; q < 5; ++q) m[q] += win.w[k] * double(h[q]);
-        }
-        T* out = moments + (r * W * C + c) * 5;
-        for (int q = 0; q < 5; ++q) out[q] = T(m[q]);
-        const double mu1 = m[0], mu2 = m[1];
-        const double a1 = 2 * mu1 * mu2 + kC1, a2 = 2 * (m[4] - mu1 * mu2) + kC2;
-        const double b1 = mu1 * mu1 + mu2 * mu2 + kC1, b2 = (m[2] - mu1 * mu1) + (m[3] - mu2 * mu2) + kC2;
-        map[r * W * C + c] = T(a1 * a2 / (b1 * b2 + kEps));
+  const int64_t n = W * C, plane = H * n;
+  std::vector<double> horiz(size_t(5) * plane);  // the 5 moments blurred along the rows
+  parallel_for(H, kRows, [&](int64_t b, int64_t e) {
+    std::vector<double> q(size_t(5) * n);
+    for (int64_t r = b; r < e; ++r) {
+      const T* xr = x + r * n;
+      const T* yr = y + r * n;
+      for (int64_t j = 0; j < n; ++j) {
+        const double a = xr[j], bb = yr[j];
+        q[j] = a;
+        q[n + j] = bb;
+        q[2 * n + j] = a * a;
+        q[3 * n + j] = bb * bb;
+        q[4 * n + j] = a * bb;
       }
+      for (int m = 0; m < 5; ++m) blur_row(q.data() + m * n, horiz.data() + m * plane + r * n, W, C, win);
+    }
+  });
+  parallel_for(H, kRows, [&](int64_t b, int64_t e) {
+    std::vector<double> v(size_t(5) * n);
+    for (int64_t r = b; r < e; ++r) {
+      for (int m = 0; m < 5; ++m) {
+        double* out = v.data() + m * n;
+        for (int64_t j = 0; j < n; ++j) out[j] = 0;
+        for (int k = 0; k < kSsimWindow; ++k) {
+          const double w = win.w[k];
+          const double* src = horiz.data() + m * plane + reflect(r + k - kR, H) * n;
+          for (int64_t j = 0; j < n; ++j) out[j] += w * src[j];
+        }
+        T* dst = moments + m * plane + r * n;
+        for (int64_t j = 0; j < n; ++j) dst[j] = T(out[j]);
+      }
+      for (int64_t j = 0; j < n; ++j) {
+        const double mu1 = v[j], mu2 = v[n + j];
+        const double a1 = 2 * mu1 * mu2 + kC1, a2 = 2 * (v[4 * n + j] - mu1 * mu2) + kC2;
+        const double b1 = mu1 * mu1 + mu2 * mu2 + kC1;
+        const double b2 = (v[2 * n + j] - mu1 * mu1) + (v[3 * n + j] - mu2 * mu2) + kC2;
+        map[r * n + j] = T(a1 * a2 / (b1 * b2 + kEps));
+      }
+    }
   });
 }
 
@@ -95,52 +119,65 @@ template <typename T>
 void ssim_backward(const T* x, const T* y, int64_t H, int64_t W, int64_t C, const T* moments,
                    const T* g_map, T* g_x) {
   const Window win;
-  const int64_t n = H * W * C;
+  const int64_t n = W * C, plane = H * n;
   // d map / d (blurred x, blurred x^2, blurred xy) at each pixel, times dL/dmap
-  std::vector<double> gm(size_t(n) * 3), gv(size_t(n) * 3);
-  parallel_for(H, 8, [&](int64_t b, int64_t e) {
-    for (int64_t p = b * W * C; p < e * W * C; ++p) {
-      const T* m = moments + p * 5;
-      const double mu1 = m[0], mu2 = m[1];
-      const double a1 = 2 * mu1 * mu2 + kC1, a2 = 2 * (double(m[4]) - mu1 * mu2) + kC2;
+  std::vector<double> gm(size_t(3) * plane), gv(size_t(3) * plane);
+  parallel_for(H, kRows, [&](int64_t b, int64_t e) {
+    for (int64_t p = b * n; p < e * n; ++p) {
+      const double mu1 = moments[p], mu2 = moments[plane + p];
+      const double a1 = 2 * mu1 * mu2 + kC1, a2 = 2 * (double(moments[4 * plane + p]) - mu1 * mu2) + kC2;
       const double b1 = mu1 * mu1 + mu2 * mu2 + kC1;
-      const double b2 = (double(m[2]) - mu1 * mu1) + (double(m[3]) - mu2 * mu2) + kC2;
-      const double d = b1 * b2 + kEps, g = g_map[p];
-      const double num = a1 * a2;
+      const double b2 = (double(moments[2 * plane + p]) - mu1 * mu1) + (double(moments[3 * plane + p]) - mu2 * mu2) + kC2;
+      const double d = b1 * b2 + kEps, g = g_map[p], num = a1 * a2;
       // a1, a2, b1, b2 through mu1: 2 mu2, -2 mu2, 2 mu1, -2 mu1; e11 reaches b2, e12 reaches a2
-      const double dmu1 = ((2 * mu2 * a2 - 2 * mu2 * a1) * d - num * (2 * mu1 * b2 - 2 * mu1 * b1)) / (d * d);
-      gm[3 * p] = g * dmu1;
-      gm[3 * p + 1] = g * (-num * b1 / (d * d));
-      gm[3 * p + 2] = g * (2 * a1 / d);
+      gm[p] = g * (((2 * mu2 * a2 - 2 * mu2 * a1) * d - num * (2 * mu1 * b2 - 2 * mu1 * b1)) / (d * d));
+      gm[plane + p] = g * (-num * b1 / (d * d));
+      gm[2 * plane + p] = g * (2 * a1 / d);
     }
   });
-  // the vertical filter's adjoint
   const Adjoint av(H, win), ah(W, win);
-  const int64_t rl = W * C * 3;
-  parallel_for(H, 8, [&](int64_t b, int64_t e) {
-    for (int64_t i = b; i < e; ++i) {
-      double* out = gv.data() + i * rl;
-      for (int64_t c = 0; c < rl; ++c) out[c] = 0;
-      for (int64_t s = av.start[i]; s < av.start[i + 1]; ++s) {
-        const double* src = gm.data() + av.source[s] * rl;
-        const double w = av.weight[s];
-        for (int64_t c = 0; c < rl; ++c) out[c] += w * src[c];
+  // the vertical filter's adjoint: rows gathered in a fixed order
+  parallel_for(H, kRows, [&](int64_t b, int64_t e) {
+    for (int64_t i = b; i < e; ++i)
+      for (int m = 0; m < 3; ++m) {
+        double* out = gv.data() + m * plane + i * n;
+        for (int64_t j = 0; j < n; ++j) out[j] = 0;
+        for (int64_t s = av.start[i]; s < av.start[i + 1]; ++s) {
+          const double w = av.weight[s];
+          const double* src = gm.data() + m * plane + av.source[s] * n;
+          for (int64_t j = 0; j < n; ++j) out[j] += w * src[j];
+        }
+      }
+  });
+  // the horizontal filter's adjoint (the symmetric filter itself away from the edges), then the
+  // chain through x, x^2 and xy
+  parallel_for(H, kRows, [&](int64_t b, int64_t e) {
+    std::vector<double> h(size_t(3) * n);
+    const int64_t lo = std::min<int64_t>(2 * kR, W), hi = std::max<int64_t>(lo, W - 2 * kR);
+    for (int64_t r = b; r < e; ++r) {
+      for (int m = 0; m < 3; ++m) {
+        const double* in = gv.data() + m * plane + r * n;
+        double* out = h.data() + m * n;
+        for (int64_t j = 0; j < n; ++j) out[j] = 0;
+        for (int k = 0; k < kSsimWindow; ++k) {
+          const double w = win.w[k];
+          const int64_t off = (kR - k) * C;
+          for (int64_t j = lo * C; j < hi * C; ++j) out[j] += w * in[j + off];
+        }
+        for (int64_t c = 0; c < W; ++c) {
+          if (c >= lo && c < hi) continue;
+          for (int64_t ch = 0; ch < C; ++ch) {
+            double acc = 0;
+            for (int64_t s = ah.start[c]; s < ah.start[c + 1]; ++s) acc += ah.weight[s] * in[ah.source[s] * C + ch];
+            out[c * C + ch] = acc;
+          }
+        }
+      }
+      for (int64_t j = 0; j < n; ++j) {
+        const int64_t p = r * n + j;
+        g_x[p] = T(h[j] + 2 * double(x[p]) * h[n + j] + double(y[p]) * h[2 * n + j]);
       }
     }
-  });
-  // the horizontal filter's adjoint, then the chain through x, x^2 and xy
-  parallel_for(H, 8, [&](int64_t b, int64_t e) {
-    for (int64_t r = b; r < e; ++r)
-      for (int64_t j = 0; j < W; ++j)
-        for (int64_t ch = 0; ch < C; ++ch) {
-          double acc[3] = {0, 0, 0};
-          for (int64_t s = ah.start[j]; s < ah.start[j + 1]; ++s) {
-            const double* src = gv.data() + ((r * W + ah.source[s]) * C + ch) * 3;
-            for (int q = 0; q < 3; ++q) acc[q] += ah.weight[s] * src[q];
-          }
-          const int64_t p = (r * W + j) * C + ch;
-          g_x[p] = T(acc[0] + 2 * double(x[p]) * acc[1] + double(y[p]) * acc[2]);
-        }
   });
 }
 

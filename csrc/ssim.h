@@ -8,7 +8,7 @@ namespace posesplat {
 constexpr int kSsimWindow = 11;
 constexpr double kSsimSigma = 1.5;
 
-// x, y: [H,W,C] row-major in [0,1]; map: [H,W,C]; moments: [H,W,C,5] the blurred x, y, x^2, y^2, xy
+// x, y: [H,W,C] row-major in [0,1]; map: [H,W,C]; moments: [5,H,W,C] the blurred x, y, x^2, y^2, xy
 // (kept for the backward). H and W must exceed the window's radius (5), as torch's reflect pad needs.
 template <typename T>
 void ssim_forward(const T* x, const T* y, int64_t H, int64_t W, int64_t C, T* map, T* moments);

@@ -21,7 +21,7 @@ class _SSIM(torch.autograd.Function):
     def forward(ctx, x, y):
         H, W, C = x.shape
         out = torch.empty_like(x)
-        moments = x.new_empty((H, W, C, 5))
+        moments = x.new_empty((5, H, W, C))
         _C.ssim_forward(x.detach(), y.detach(), out, moments)
         ctx.save_for_backward(x, y, moments)
         return out

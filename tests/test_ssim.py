@@ -21,7 +21,7 @@ def _pair(seed, h, w, dtype=torch.float32):
     return a.to(dtype), b.to(dtype)
 
 
-@pytest.mark.parametrize("h,w", [(6, 6), (23, 37), (120, 160)])
+@pytest.mark.parametrize("h,w", [(6, 6), (12, 15), (23, 37), (120, 160)])
 def test_float64_is_kornias_ssim(h, w):
     a, b = _pair(0, h, w, torch.float64)
     x, xk = a.clone().requires_grad_(True), a.clone().requires_grad_(True)
