@@ -25,7 +25,7 @@ import numpy as np
 
 from posesplat.config import apply_overrides, load_config
 from posesplat.metrics import pose_errors, with_cameras
-from posesplat.refine import Refiner
+from posesplat.refiner import Refiner
 from posesplat.scene import Scene
 
 

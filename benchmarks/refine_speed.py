@@ -98,11 +98,11 @@ def instrument(timer: PhaseTimer) -> None:
 
     import torch
 
-    from posesplat import cli, gaussians, refine, scene, tracks, viz
+    from posesplat import cli, gaussians, refiner, scene, tracks, viz
 
     render = importlib.import_module("posesplat.render")  # the package exports the function of that name
 
-    R = refine.Refiner
+    R = refiner.Refiner
     for attr, name in (("train_step", "steps"), ("render_view", "render"), ("_loss", "loss"),
                        ("_densify", "densify"), ("restart_splats", "restarts"), ("evaluate", "evaluate"),
                        ("polish_cameras", "camera_polish"), ("lm_poses", "camera_lm"), ("_initial_adjustment", "initial_ba"),

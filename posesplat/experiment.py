@@ -7,7 +7,7 @@ triangulated from the perturbed cameras) into::
 
     OUT/<scene>/<noise-tag>/seed<k>/noisy/          the perturbed model (same format as the input)
 
-and each variant refines it (``posesplat.cli.run_refine`` with the variant's config, the
+and each variant refines it (``posesplat.app.run_refine`` with the variant's config, the
 unperturbed model as the reference) into::
 
     OUT/<scene>/<noise-tag>/seed<k>/<variant>/      sparse/0, splats.ply, report.json, config.yaml
@@ -202,7 +202,7 @@ class _Models:
 
 def _ensure_noisy(cell: Cell, models: _Models) -> bool:
     """Write the cell's perturbed model unless it exists; returns whether it was written."""
-    from .cli import write_model
+    from .app import write_model
 
     if cell.noisy_dir.is_dir() and any(cell.noisy_dir.iterdir()):
         return False
@@ -248,8 +248,8 @@ def run_experiment(exp, *, seeds: Optional[Sequence[int]] = None, quiet: bool = 
     []). ``log`` receives one line per cell (default: print; nothing with ``quiet``)."""
     import json
 
-    from .cli import checkpoint_path, run_refine
-    from .refine import Interrupted, NumericalError
+    from .app import checkpoint_path, run_refine
+    from .refiner import Interrupted, NumericalError
 
     if log is None:
         log = print if dry_run or not quiet else (lambda s: None)
@@ -454,9 +454,9 @@ def _parse_seeds(text: str) -> list[int]:
 
 
 def main_experiment(argv: Sequence[str]) -> int:
-    from .cli import _is_user_error
+    from .app import is_user_error
     from .config import load_experiment
-    from .refine import Interrupted
+    from .refiner import Interrupted
 
     a = _parser().parse_args(list(argv))
     try:
@@ -481,7 +481,7 @@ def main_experiment(argv: Sequence[str]) -> int:
               "continue", file=sys.stderr)
         return 130
     except Exception as e:
-        if a.debug or not _is_user_error(e):
+        if a.debug or not is_user_error(e):
             raise
         print(f"refine-cameras experiment: error: {e}", file=sys.stderr)
         return 2

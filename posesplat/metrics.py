@@ -436,3 +436,24 @@ def retriangulated_reprojection_errors(rec: pycolmap.Reconstruction, viewmats: M
 def mean_reprojection_error(rec: pycolmap.Reconstruction, viewmats=None, intrinsics=None) -> float:
     """Mean of :func:`reprojection_errors` (pixels)."""
     return reprojection_errors(rec, viewmats, intrinsics)["mean"]
+
+
+def errors_markdown(err: dict) -> str:
+    """A markdown table of :func:`pose_errors`' figures (what ``refine-cameras eval --md`` writes)."""
+    r = err["rotation_deg"]
+    rows = ["| metric | mean | median | max |", "| --- | --- | --- | --- |"]
+    for k, unit in (("rotation_deg", "deg"), ("translation_rel", "x scene size"), ("focal_pct", "%"), ("pp_px", "px")):
+        v = err[k]
+        rows.append(f"| {k} ({unit}) | {v['mean']:.4g} | {v['median']:.4g} | {v['max']:.4g} |")
+    c = err["common_rotation"]
+    rows.append(f"| rotation without the common turn (deg) | {c['rotation_deg_without_common']['mean']:.4g} | "
+                f"{c['rotation_deg_without_common']['median']:.4g} | {c['rotation_deg_without_common']['max']:.4g} |")
+    dx, dy = err["pp_offset_px"]
+    rows.append(f"| principal point offset, median (px) | | ({dx:.3g}, {dy:.3g}) | |")
+    al = err["alignment"]
+    rows.append(f"| alignment residual, rms (x scene size) | | {al['residual_rel']:.3g} | {al['residual_max_rel']:.3g} |")
+    rows.append(f"\nimages: {err['num_images']}, under 0.1 deg: {100 * r['frac_below_0.1deg']:.0f}%, "
+                f"under 1 deg: {100 * r['frac_below_1deg']:.0f}%; the turn all cameras share in their own "
+                f"frames: {math.hypot(*c['deg'][:2]):.3g} deg of tilt/pan, which makes up for a principal point "
+                f"({c['as_pp_px'][0]:.3g}, {c['as_pp_px'][1]:.3g}) px off the reference's")
+    return "\n".join(rows)

@@ -137,7 +137,7 @@ def test_rerun_reuses_cells(experiment):
 
 
 def test_interrupted_cell_resumes_from_its_checkpoint(demo, monkeypatch, capsys):
-    from posesplat.refine import Refiner
+    from posesplat.refiner import Refiner
 
     path = demo.parent / "interrupt.yaml"
     path.write_text(EXPERIMENT.replace("out: results", "out: interrupted").replace(

@@ -316,7 +316,7 @@ def test_sigterm_while_writing_stops_and_leaves_nothing(demo, tmp_path):
 
 def test_publish_onto_a_filled_out_is_one_line(tmp_path):
     """The last guard of class 7: --out filled by someone else between the check and the rename."""
-    from posesplat.cli import _publish
+    from posesplat.app import _publish
     from posesplat.errors import InputError
 
     stage, out = tmp_path / ".out.partial", tmp_path / "out"

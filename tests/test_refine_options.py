@@ -9,7 +9,7 @@ import torch
 from benchmark_scripts import load_benchmark
 from conftest import demo_scene_dir
 from posesplat.config import apply_overrides, load_config
-from posesplat.refine import Refiner
+from posesplat.refiner import Refiner
 from posesplat.scene import Scene
 
 
@@ -94,7 +94,7 @@ def _resumed_ends_as_whole(tmp_path_factory, over, stop_after, make=None):
     """Run ``over`` whole; run it again stopped after step ``stop_after`` and resumed from the
     checkpoint's state; assert both end with the same bits. Returns the whole run's result.
     ``make(tmp_path_factory, overrides)`` builds each Refiner (default: on the demo)."""
-    from posesplat.refine import Interrupted
+    from posesplat.refiner import Interrupted
 
     make = make or _demo_refiner
     whole = make(tmp_path_factory, over).run()
@@ -388,7 +388,7 @@ def test_a_resumed_run_across_a_restart_ends_bit_for_bit_as_an_uninterrupted_one
 def test_final_ba_without_tracks_leaves_the_cameras_and_says_so(tmp_path_factory, monkeypatch):
     import pycolmap
 
-    import posesplat.refine as refine_module
+    import posesplat.refiner as refine_module
 
     r = _demo_refiner(tmp_path_factory, ["cameras.warmup=2", "optim.steps=6", "rerun.enabled=false",
                                          "cameras.lm_iterations=0", "cameras.final_ba=poses+focal"])

@@ -299,7 +299,7 @@ def test_a_step_that_throws_a_camera_behind_the_scene_is_undone(demo):
     scene): the step is rejected for that image (its pose is put back), recorded with the image's
     name, the other images keep their step, and the run goes on."""
     from posesplat.config import apply_overrides, load_config
-    from posesplat.refine import Refiner
+    from posesplat.refiner import Refiner
     from posesplat.scene import Scene
 
     cfg = apply_overrides(load_config(None), ["cameras.warmup=0", "data.downscale=4", "optim.threads=1"])

@@ -196,7 +196,7 @@ def scene(run):
 def test_recordings_do_not_mix(tmp_path, scene):
     """Two loggers in one process write separate files and leave the global recording alone."""
     from posesplat.config import apply_overrides, load_config
-    from posesplat.refine import Refiner
+    from posesplat.refiner import Refiner
 
     cfg = apply_overrides(load_config(None), cli.DEMO_OVERRIDES + ["rerun.images=0"])
     refiner = Refiner(scene, cfg)

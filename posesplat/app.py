@@ -1,0 +1,590 @@
+"""The application layer: a refine-cameras run from folders to folders, safely.
+
+:func:`run_refine` loads a COLMAP model and its photos, refines them (:class:`posesplat.refiner.Refiner`)
+and writes ``out/{sparse/0, splats.ply, report.json, config.yaml, refine.rrd}`` atomically (a staging
+folder renamed into place; never half a result, never into the inputs), with checkpoints and
+``--resume``, and SIGINT/SIGTERM turned into a checkpoint or a clean stop. :func:`write_model` writes
+a model the same way; :func:`demo_scene` builds the embedded demo. The command line
+(:mod:`posesplat.cli`) and the experiment runner (:mod:`posesplat.experiment`) call this module;
+it calls neither.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import errno
+import io
+import json
+import os
+import re
+import shutil
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX: no folder locks
+    fcntl = None
+
+from .atomic import temp_dir
+from .environment import describe
+from .errors import DiskFullError, InputError, not_a_regular_file
+
+__all__ = ["refine", "Result", "SCHEMA_VERSION", "DEMO_OVERRIDES", "run_refine", "write_model", "checkpoint_path", "demo_scene", "is_user_error",
+           "write_json", "received_signals", "check_out"]
+
+
+# The demo scene is small (240x180 photos): render it at full size, in fewer steps. No splat
+# restarts: its 2,000 seed points need the whole run (restarts at 300 and 450: 27.0 dB, not 32.0).
+# No final bundle adjustment: its principal point stays 4.4 px off, and on 240x180 photos the poses
+# adjusted to it turn 1.1 deg to match (rotation 1.10 deg against 0.44; translation 0.0015 against 0.0100).
+# Seeds a tenth of their kNN size: blobs as wide as the gaps between its sparse points render the
+# scene fatter and fx shrank to match (2.70 % off at 1.0, 1.23 % at 0.1; docs/demo.md).
+DEMO_OVERRIDES = [
+    "data.downscale=1", "optim.steps=900", "optim.coarse_to_fine=[2,1]", "cameras.warmup=150",
+    "splats.sh_degree=1", "splats.densify_from=100", "splats.densify_until=600", "splats.init_scale=0.1",
+    "splats.max_gaussians=40000", "splats.restart_at=[]", "cameras.final_ba=none", "run.checkpoint_every=0",
+    "cameras.lr_pose=0.05", "cameras.lr_focal=0.1", "cameras.lr_pp=0.3",  # its photos are small: finer steps
+]
+
+
+def checkpoint_path(out: Path) -> Path:
+    return out.with_name(out.name + ".checkpoint.pt")
+
+
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
+def _free_bytes(folder: Path) -> Optional[int]:
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return None
+
+
+def _save_checkpoint(path: Path, refiner, cfg_dict: dict) -> None:
+    """Write the checkpoint to ``path`` atomically: in full to ``path.tmp``, then renamed over the
+    last one. Where it does not fit, the partial ``.tmp`` goes, the last good checkpoint stays and
+    `DiskFullError` says how big it is."""
+    import torch
+
+    buf = io.BytesIO()  # serialised first: its size is known, and a full disk shows as OSError
+    torch.save({"config": cfg_dict, "refiner": refiner.resume_state()}, buf)
+    data = buf.getbuffer()
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if e.errno in _NO_SPACE:
+            raise DiskFullError(path, "the checkpoint", len(data), _free_bytes(path.parent)) from None
+        raise
+
+
+def _load_checkpoint(path: Path, cfg_dict: dict) -> dict:
+    import torch
+
+    why = not_a_regular_file(path)
+    if why is not None:
+        raise InputError(path, "no checkpoint to resume from" if why == "does not exist" else why)
+    try:
+        ck = torch.load(path, weights_only=True)  # never unpickles arbitrary objects
+    except Exception as e:
+        raise InputError(path, f"cannot read the checkpoint ({type(e).__name__})") from None
+    if ck.get("config") != cfg_dict:
+        raise InputError(path, "the checkpoint was written with another configuration; resume with the same "
+                               "--config and --set options")
+    return ck["refiner"]
+
+
+def check_out(out: Path, inputs: Sequence[tuple[str, Path]] = ()) -> Path:
+    """Fail early on an --out that holds something already or cannot be made/written, that is the
+    current folder or one above it, or that lies inside one of ``inputs`` ((what, folder): the
+    model and images folders); creates nothing."""
+    out_abs = Path(os.path.abspath(out))
+    try:
+        cwd = Path.cwd()
+    except OSError:
+        cwd = None
+    if out_abs.parent == out_abs or (cwd is not None and (out_abs == cwd or out_abs in cwd.parents)):
+        raise InputError(out, "is the current folder (or one above it); name a new folder for the output, "
+                              "e.g. --out ./refined")
+    if out.is_symlink():
+        raise InputError(out, "is a symbolic link; name the folder itself, or a new one")
+    out_real = Path(os.path.realpath(out))
+    for what, folder in inputs:
+        real = Path(os.path.realpath(folder))
+        if out_real == real or real in out_real.parents:
+            raise InputError(out, f"lies inside the input {what} {folder}; the input is never written: "
+                                  "choose an --out outside it")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(out, "already exists and is not empty (it holds a run, or something else); "
+                              "choose another --out")
+    missing = _missing_parents(out)  # made later, once there is something to write
+    ancestor = (missing[0] if missing else out.resolve()).parent
+    if not ancestor.is_dir():
+        raise InputError(out, f"cannot create the output folder ({ancestor} is not a folder)")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise InputError(out, "cannot write there (permission denied)")
+    return out
+
+
+def _missing_parents(out: Path) -> list[Path]:
+    """The folders above --out that do not exist yet, outermost first."""
+    missing, parent = [], out.resolve().parent
+    while not parent.exists():
+        missing.insert(0, parent)
+        parent = parent.parent
+    return missing
+
+
+def _staging(out: Path) -> tuple[Path, list[Path]]:
+    """A temporary folder beside --out (the finished run is renamed into place) and the parent
+    folders made for it, outermost first, so that a failed run can remove them again.
+
+    The folder is ``.OUT.<pid>-<start>.<random>.partial``: the pid and start time (Linux) of the
+    process writing it. Under a lock on the parent folder, staging folders of this --out whose
+    process is gone (SIGKILL, a crash) are removed, with a half-written checkpoint, and one whose
+    process still runs stops this run: two runs never write one --out at once."""
+    made = _missing_parents(out)
+    try:
+        for d in made:
+            d.mkdir()
+        parent = out.resolve().parent
+        with _folder_lock(parent):
+            _clear_stale(out, parent)
+            pid = os.getpid()
+            return temp_dir(parent, f".{out.resolve().name}.{pid}-{_proc_start(pid)}.", ".partial"), made
+    except InputError:
+        _discard(None, made)
+        raise
+    except OSError as e:
+        _discard(None, made)
+        if e.errno in _NO_SPACE:
+            raise DiskFullError(out, "the staging folder", None, _free_bytes(out.resolve().parent)) from None
+        raise InputError(out, f"cannot write there ({e.strerror})") from None
+
+
+@contextlib.contextmanager
+def _folder_lock(folder: Path):
+    """An exclusive flock on ``folder`` (released when the block ends or the process dies)."""
+    if fcntl is None:
+        yield
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _proc_start(pid: int) -> int:
+    """The start time of process ``pid`` (clock ticks since boot, /proc), or 0 where unknown."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_bytes().rsplit(b")", 1)[1].split()
+        return int(fields[19])
+    except (OSError, IndexError, ValueError):
+        return 0
+
+
+def _process_alive(pid: int, start: int) -> bool:
+    """Whether process ``pid`` runs and is the one that started at ``start`` (not a later process
+    given the same pid; 0: unknown, the pid decides). A zombie is dead."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # it exists, run by another user
+    except OSError:
+        return True
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_bytes().rsplit(b")", 1)[1].split()
+        if fields[0] == b"Z":
+            return False
+        now = int(fields[19])
+    except (OSError, IndexError, ValueError):
+        return True
+    return not (start and now != start)
+
+
+def _clear_stale(out: Path, parent: Path) -> None:
+    """Remove the staging folders of --out whose process is gone, and a half-written checkpoint;
+    raise InputError if another live process writes this --out."""
+    pattern = re.compile(r"^\." + re.escape(out.resolve().name) + r"\.(\d+)-(\d+)\.[^.]+\.partial$")
+    live = []
+    for entry in os.scandir(parent):
+        m = pattern.match(entry.name)
+        if m is None or not entry.is_dir(follow_symlinks=False):
+            continue
+        if _process_alive(int(m[1]), int(m[2])):
+            live.append(int(m[1]))
+        else:
+            shutil.rmtree(entry.path, ignore_errors=True)
+    if live:
+        raise InputError(out, f"another run (pid {live[0]}) is writing this output folder now; wait for it "
+                              "to end or choose another --out")
+    ckpt = checkpoint_path(out.resolve())
+    ckpt.with_name(ckpt.name + ".tmp").unlink(missing_ok=True)  # nobody writes it: a killed run's
+
+
+def _discard(stage: Optional[Path], made: list[Path]) -> None:
+    """Remove a staging folder and the parent folders made for it that are still empty."""
+    if stage is not None:
+        shutil.rmtree(stage, ignore_errors=True)
+    for d in reversed(made):
+        try:
+            d.rmdir()
+        except OSError:  # not empty (a checkpoint lies there) or already gone
+            break
+
+
+def _publish(stage: Path, out: Path) -> None:
+    try:
+        if out.exists():
+            out.rmdir()  # empty (checked): os.replace needs it gone or empty
+        os.replace(stage, out)
+    except OSError as e:
+        if e.errno in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
+            raise InputError(out, "was filled by something else while this run worked; this run's output "
+                                  "was discarded") from None
+        raise
+
+
+def write_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=float))
+    os.replace(tmp, path)
+
+
+def _progress(cfg, quiet: bool):
+    """(per-step update, phase label, bar), all None when quiet."""
+    if quiet or cfg.run.quiet:
+        return None, None, None
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.optim.steps, unit="step", dynamic_ncols=True, file=sys.stderr)
+
+    def update(info):
+        bar.update(1)
+        if info["step"] % 10 == 0 or info["step"] == cfg.optim.steps - 1:
+            bar.set_postfix(loss=f"{info['loss']:.4f}", psnr=f"{info.get('psnr', float('nan')):.2f}",
+                            n=info.get("gaussians", 0), refresh=False)
+
+    def phase(name, done, of):  # after the steps: the bar is full, its label counts on
+        bar.set_description_str(f"{name} {done}/{of}")
+
+    return update, phase, bar
+
+
+def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False, rerun: bool = True,
+               rerun_live: Optional[Sequence[str]] = None, reference: Optional[Path] = None,
+               resume: bool = False) -> dict:
+    """Load, refine, write ``out/{sparse/0, splats.ply, report.json, config.yaml}``; returns the report."""
+    from .config import dump_yaml, to_dict
+    from .gaussians import save_ply
+    from .refiner import Interrupted, Refiner
+    from .scene import Scene, load_model, write_refined_model
+
+    t_start = time.perf_counter()
+    check_out(out, [("model folder", Path(model)), ("images folder", Path(images))])
+    scene = Scene.load(model, images, downscale=cfg.data.downscale, cache_bytes=cfg.data.cache_mb << 20,
+                       min_long_side=cfg.data.min_long_side)
+    scene.check_refinable()
+    if cfg.data.downscale == 0:  # auto: the run's config (config.yaml, the report) says what it chose
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, downscale=scene.downscale))
+    refiner = None
+    armed, deferred = [False], []
+
+    def on_signal(signum, _frame):  # before the loop runs there is nothing to save: stop now, cleaning up
+        received_signals.append(signum)
+        if refiner is not None:
+            refiner.request_stop()
+        elif armed[0]:
+            raise KeyboardInterrupt
+        else:  # the staging folder is being made: stop once it is known, so the cleanup removes it
+            deferred.append(signum)
+
+    stops = {signal.SIGINT, signal.SIGTERM}
+    signal.pthread_sigmask(signal.SIG_BLOCK, stops)  # held until the cleanup below is armed
+    previous = {sig: signal.signal(sig, on_signal) for sig in stops}
+    stage, made = None, []
+    try:
+        try:
+            stage, made = _staging(out)
+        finally:
+            # the mask holds this thread only: a thread of a library may take the signal meanwhile,
+            # and its Python handler then runs here before _staging returns (hence `deferred`)
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, stops)
+        armed[0] = True
+        if deferred:
+            raise KeyboardInterrupt
+        update, phase, bar = _progress(cfg, quiet)
+        logger = None
+        if (rerun and cfg.rerun.enabled) or rerun_live:
+            from .viz import RerunLogger
+
+            ref_rec = load_model(reference)[0] if reference is not None else None
+            logger = RerunLogger(scene, cfg, save_path=stage / "refine.rrd" if (rerun and cfg.rerun.enabled) else None,
+                                 live=rerun_live, reference=ref_rec)
+        try:
+            refiner = Refiner(scene, cfg, progress=update, on_step=logger.on_step if logger else None,
+                              on_phase=phase)
+            ckpt, cfg_dict = checkpoint_path(out), to_dict(cfg)
+            if resume:
+                refiner.load_state_dict(_load_checkpoint(ckpt, cfg_dict))
+                if bar is not None:
+                    bar.update(refiner.step)
+            result = refiner.run(checkpoint=lambda r: _save_checkpoint(ckpt, r, cfg_dict))
+            if bar is not None:
+                bar.close()
+            if logger is not None:
+                logger.finish(refiner, result)
+        finally:
+            if logger is not None:
+                logger.close()
+        if logger is not None:
+            result.report["time_s"]["logging"] = logger.time_s
+
+        def stop_point():  # a SIGINT/SIGTERM while the outputs are written stops before the next one
+            if refiner.stop_requested:
+                _save_checkpoint(ckpt, refiner, cfg_dict)  # the end of the steps: --resume writes them
+                raise Interrupted("stopped while writing the outputs")
+
+        needed = _output_bytes(scene, result.splats)
+        try:
+            _reserve(stage, needed)
+            stop_point()
+            write_refined_model(scene, result.viewmats, result.intrinsics, stage / "sparse" / "0",
+                                fmt=scene.model_format)
+            _read_back(stage / "sparse" / "0", scene, needed, out)
+            stop_point()
+            save_ply(result.splats, stage / "splats.ply")
+            dump_yaml(cfg, stage / "config.yaml")
+        except OSError as e:
+            if e.errno in _NO_SPACE:
+                raise DiskFullError(out, "the outputs", needed, _free_bytes(stage)) from None
+            raise
+        stop_point()
+        report = result.report
+        report["input"] = {"model": str(model), "images": str(images), "format": scene.model_format,
+                           "num_images": len(scene), "num_cameras": len(scene.cameras)}
+        if reference is not None:
+            from .metrics import pose_errors
+
+            ref, _ = load_model(reference)
+            inp, _ = load_model(model)
+            outm, _ = load_model(stage / "sparse" / "0")
+            report["against_reference"] = {"reference": str(reference), "before": _summary(pose_errors(inp, ref)),
+                                           "after": _summary(pose_errors(outm, ref))}
+        report["time_s"]["total"] = time.perf_counter() - t_start
+        import resource
+
+        report["environment"] = describe(cfg.optim.threads or os.cpu_count())
+        # ru_maxrss: kilobytes on Linux, bytes on macOS
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        report["peak_memory_mb"] = rss / (1 << 20 if sys.platform == "darwin" else 1 << 10)
+        try:
+            write_json(stage / "report.json", report)
+        except OSError as e:
+            if e.errno in _NO_SPACE:
+                raise DiskFullError(out, "the outputs", needed, _free_bytes(stage)) from None
+            raise
+        stop_point()
+        _publish(stage, out)
+        ckpt.unlink(missing_ok=True)
+    except BaseException:
+        _discard(stage, made)
+        raise
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return report
+
+
+def _output_bytes(scene, splats) -> int:
+    """About how many bytes the outputs take: the model as big as the input's (the same records;
+    text a tenth more for the numbers' lengths), the PLY exactly, 64 KiB for report and config."""
+    from .gaussians import ply_field_names
+    from .scene import _MODEL_FILE_NAMES
+
+    model = 0
+    if scene.model_path is not None:
+        for name in _MODEL_FILE_NAMES:
+            f = Path(scene.model_path) / name
+            if name.endswith(scene.model_format) and f.is_file():
+                model += f.stat().st_size
+    if scene.model_format == "txt":
+        model = int(model * 1.1)
+    ply = 4 * len(splats) * len(ply_field_names(splats.sh_degree)) + 4096
+    return model + ply + (64 << 10)
+
+
+def _reserve(folder: Path, nbytes: int) -> None:
+    """Fail now, writing nothing, if ``nbytes`` do not fit where ``folder`` is: they are allocated
+    (posix_fallocate) and given back. Where the file system cannot tell, the writes will."""
+    if not hasattr(os, "posix_fallocate"):
+        return
+    probe = folder / ".space-check"
+    fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        os.posix_fallocate(fd, 0, max(1, nbytes))
+    except OSError as e:
+        if e.errno in _NO_SPACE:
+            raise
+    finally:
+        os.close(fd)
+        probe.unlink()
+
+
+def _read_back(folder: Path, scene, needed: int, out: Path) -> None:
+    """Check the written model (pycolmap's writers do not report a failed write: on a full disk
+    they leave short files): it must read back with as many cameras, images and points."""
+    from .scene import _precheck
+
+    rec = scene.reconstruction
+    try:
+        raw = _precheck(folder, scene.model_format)
+        ok = (len(raw.cameras), len(raw.images), len(raw.point_ids)) == (
+            rec.num_cameras(), rec.num_images(), rec.num_points3D())
+    except InputError:
+        ok = False
+    if not ok:
+        free = _free_bytes(folder)
+        if free is not None and free < needed:
+            raise DiskFullError(out, "the refined model", needed, free)
+        raise InputError(out, "the refined model did not read back as written (a disk or file system error?)")
+
+
+def _summary(errors: dict) -> dict:
+    keys = ("rotation_deg", "translation_rel", "focal_pct", "pp_px")
+    return {k: errors[k] for k in keys}
+
+
+def demo_scene() -> Path:
+    """The demo scene's folder (sparse/0, images, reference/0), built once into the temp folder."""
+    import hashlib
+
+    from . import demo
+
+    # keyed by the generator's source, so a changed demo is never served stale
+    tag = hashlib.sha256(Path(demo.__file__).read_bytes()).hexdigest()[:12]
+    scene_dir = Path(tempfile.gettempdir()) / f"posesplat-demo-scene-{tag}"
+    if not (scene_dir / "sparse" / "0").is_dir():
+        print(f"building the demo scene in {scene_dir} ...", file=sys.stderr)
+        demo.make_demo(scene_dir)
+    return scene_dir
+
+
+received_signals: list[int] = []  # the stop signals run_refine's handler saw, in order
+
+
+def is_user_error(e: BaseException) -> bool:
+    from .refiner import NumericalError
+
+    return isinstance(e, (InputError, NumericalError))
+
+
+def write_model(rec, out: Path, fmt: str, inputs: Sequence[tuple[str, Path]] = ()) -> None:
+    """Write a reconstruction atomically into an empty or new folder (not inside ``inputs``)."""
+    check_out(out, inputs)
+    stage, made = _staging(out)
+    try:
+        (rec.write_binary if fmt == "bin" else rec.write_text)(str(stage))
+        _publish(stage, out)
+    except BaseException:
+        _discard(stage, made)
+        raise
+
+
+# --- the public entry point ------------------------------------------------------------------
+SCHEMA_VERSION = 1  # of Result.to_json() and report.json's layout
+
+
+@dataclasses.dataclass
+class Result:
+    """What :func:`refine` gives back.
+
+    ``model``: the refined ``pycolmap.Reconstruction`` (the input's ids, names, camera models and
+    points); ``splats``: the fitted :class:`posesplat.gaussians.Splats`, in the model's frame;
+    ``report``: report.json's content (errors, losses, times; docs/usage.md); ``out``: the folder
+    the outputs were written to, or None.
+    """
+
+    model: object
+    splats: object
+    report: dict
+    out: Optional[Path] = None
+    schema_version: int = SCHEMA_VERSION
+
+    @property
+    def intrinsics(self) -> dict[int, tuple[float, float, float, float]]:
+        """Camera id -> refined (fx, fy, cx, cy), full-resolution pixels."""
+        from .scene import pinhole_intrinsics
+
+        return {int(cid): tuple(float(v) for v in pinhole_intrinsics(cam)) for cid, cam in self.model.cameras.items()}
+
+    def to_json(self) -> str:
+        """The result without its model and splats (those are files): schema version, output folder
+        and report."""
+        return json.dumps({"schema_version": self.schema_version, "out": None if self.out is None else str(self.out),
+                           "report": self.report}, indent=1, default=float)
+
+
+def refine(model: str | os.PathLike, images: str | os.PathLike, config=None, *, out: str | os.PathLike | None = None,
+           quiet: bool = True, rerun: bool = False, reference: str | os.PathLike | None = None,
+           **sections) -> Result:
+    """Refine a COLMAP model's poses and intrinsics against its photos, as ``refine-cameras`` does.
+
+    Args:
+        model: the COLMAP model folder (``sparse/0``; .bin or .txt).
+        images: the folder of the photos it names.
+        config: None (the defaults), a YAML path, a ``posesplat.config.Config`` or a dict of sections.
+        out: write the outputs there (a new or empty folder, as the CLI's ``--out``); None: into a
+            temporary folder that is removed once the result is read back.
+        quiet: no progress bar. rerun: write ``refine.rrd`` too. reference: a model to score against.
+        **sections: config sections given over ``config``, e.g. ``optim={"steps": 500}``,
+            ``cameras={"focal": False}``; a wrong key is refused with a "did you mean".
+
+    Returns:
+        :class:`Result`. Raises :class:`posesplat.errors.InputError` (and its ``ConfigError``) for bad
+        input, worded as the CLI's one line.
+
+    >>> import posesplat
+    >>> posesplat.refine("no/such/model", "no/such/images")  # doctest: +IGNORE_EXCEPTION_DETAIL
+    Traceback (most recent call last):
+    posesplat.errors.InputError: no/such/model: ...
+    """
+    import pycolmap
+
+    from .config import Config, config_from_dict, load_config
+    from .gaussians import load_ply
+
+    if config is None or isinstance(config, (str, os.PathLike)):
+        cfg = load_config(config)
+    elif isinstance(config, Config):
+        cfg = config.validate()
+    else:
+        cfg = config_from_dict(config, "refine(config=...)")
+    if sections:
+        cfg = config_from_dict(sections, "refine() keyword arguments", base=cfg)
+    with contextlib.ExitStack() as stack:
+        if out is None:
+            folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="posesplat-"))) / "run"
+        else:
+            folder = Path(os.path.normpath(out))
+        report = run_refine(Path(model), Path(images), folder, cfg, quiet=quiet, rerun=rerun,
+                            reference=None if reference is None else Path(reference))
+        rec = pycolmap.Reconstruction(str(folder / "sparse" / "0"))
+        splats = load_ply(folder / "splats.ply")
+    return Result(model=rec, splats=splats, report=report, out=None if out is None else folder)

@@ -1,0 +1,109 @@
+"""posesplat.refine, the public entry point: the CLI's run as a function, its Result, and the
+import graph pointing one way (cli -> app -> refiner)."""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import json
+import tempfile
+from pathlib import Path
+
+import pytest
+
+import posesplat
+from posesplat import cli
+from posesplat.config import ConfigError
+
+FEW = {"data": {"downscale": 1}, "optim": {"steps": 40}, "cameras": {"warmup": 10, "lm_iterations": 0},
+       "splats": {"restart_at": [], "densify_from": 10, "densify_until": 30, "densify_every": 10, "sh_degree": 0},
+       "run": {"checkpoint_every": 0}}
+FEW_SETS = [f"{section}.{key}={json.dumps(value)}" for section, keys in FEW.items() for key, value in keys.items()]
+
+
+def _digest(folder: Path) -> dict:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted((folder / "sparse" / "0").iterdir())}
+
+
+def test_refine_is_the_clis_run(demo, tmp_path):
+    """The same model, photos and settings give the CLI's bytes, and the Result holds what it wrote."""
+    res = posesplat.refine(demo / "sparse" / "0", demo / "images", out=tmp_path / "api", **FEW)
+    rc = cli.main(["refine", str(demo / "sparse" / "0"), "--images", str(demo / "images"), "--out",
+                   str(tmp_path / "cli"), "--quiet", "--no-rerun", *[x for s in FEW_SETS for x in ("--set", s)]])
+    assert rc == 0
+    assert _digest(tmp_path / "api") == _digest(tmp_path / "cli")
+    assert res.out == tmp_path / "api"
+    report = json.loads((tmp_path / "api" / "report.json").read_text())
+    assert json.loads(res.to_json()) == {"schema_version": posesplat.app.SCHEMA_VERSION, "out": str(tmp_path / "api"),
+                                         "report": report}
+    # the model, splats and intrinsics are what the run wrote and reported
+    assert sorted(res.model.reg_image_ids()) == sorted(im["image_id"] for im in report["images"])
+    written = posesplat.gaussians.load_ply(tmp_path / "api" / "splats.ply")
+    assert len(res.splats) == len(written) > 0
+    for cam in report["cameras"]:
+        after = cam["after"]
+        assert res.intrinsics[cam["camera_id"]] == pytest.approx((after["fx"], after["fy"], after["cx"], after["cy"]))
+        assert res.intrinsics[cam["camera_id"]] != pytest.approx(tuple(cam["before"].values()))  # it moved
+
+
+def test_refine_without_out_leaves_nothing(demo, monkeypatch):
+    made = []
+    real = tempfile.TemporaryDirectory
+
+    def recording(*a, **k):
+        t = real(*a, **k)
+        made.append(Path(t.name))
+        return t
+
+    monkeypatch.setattr(tempfile, "TemporaryDirectory", recording)
+    res = posesplat.refine(demo / "sparse" / "0", demo / "images", config={"optim": {"steps": 20}}, **FEW)
+    assert res.out is None and len(res.model.images) > 0 and len(res.splats) > 0
+    assert made and not any(p.exists() for p in made)
+
+
+def test_refine_refuses_a_wrong_key_by_name(demo, tmp_path):
+    with pytest.raises(ConfigError, match="did you mean 'optim.steps'"):
+        posesplat.refine(demo / "sparse" / "0", demo / "images", out=tmp_path / "o", optim={"stepz": 3})
+    assert not (tmp_path / "o").exists()
+
+
+def _imports(path: Path) -> set[str]:
+    """The posesplat modules a module imports (anywhere in it, function-level imports included)."""
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level == 1:
+            if node.module:
+                names.add(node.module.split(".")[0])
+            else:  # from . import x
+                names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("posesplat."):
+            names.add(node.module.split(".")[1])
+    return names
+
+
+def test_imports_point_one_way():
+    pkg = Path(posesplat.__file__).parent
+    graph = {p.stem: _imports(p) for p in pkg.glob("*.py")}
+    assert "cli" not in set().union(*(v for k, v in graph.items() if k != "cli")), "only the CLI may import the CLI"
+    # no cycle anywhere: a depth-first search finds no back edge
+    state: dict[str, int] = {}
+
+    def visit(m, path):
+        state[m] = 1
+        for n in sorted(graph.get(m, ())):
+            if n not in graph:
+                continue
+            assert state.get(n) != 1, "import cycle: " + " -> ".join(path + [n])
+            if n not in state:
+                visit(n, path + [n])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])
+
+
+def test_a_mistyped_command_is_named(capsys):
+    assert cli.main(["evall", "x", "y"]) == 2
+    assert capsys.readouterr().err.strip() == "refine-cameras: unknown command 'evall' (did you mean 'eval'?)"
