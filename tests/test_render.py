@@ -190,8 +190,8 @@ def test_means2d_gradient_is_exposed():
     assert float(out.means2d.grad[~vis].abs().sum()) == 0
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_bitwise_identical_across_thread_counts(dtype):
+@pytest.mark.parametrize("dtype,antialiased", [(torch.float32, False), (torch.float64, False), (torch.float32, True)])
+def test_bitwise_identical_across_thread_counts(dtype, antialiased):
     s = random_scene(9, 3000, 97, 61, sh_degree=2, dtype=dtype)
     results = []
     old = posesplat.get_num_threads()
@@ -199,7 +199,7 @@ def test_bitwise_identical_across_thread_counts(dtype):
         for threads in (1, 2, 4):
             posesplat.set_num_threads(threads)
             a = with_grad(s)
-            out = posesplat.render(*args_of(a))
+            out = posesplat.render(*args_of(a), antialiased=antialiased)
             _loss(out).backward()
             results.append([out.image, out.alpha] + [a[k].grad for k in GRAD_KEYS])
     finally:

@@ -1,5 +1,5 @@
-"""The antialiased renderer (``render(..., antialiased=True)``): against the reference, gradcheck,
-thread counts, and the property it exists for (a small render matches a large one area-downsampled)."""
+"""The antialiased renderer (``render(..., antialiased=True)``): against the reference, gradcheck
+(thread counts: test_render.py), and the property it exists for (a small render matches a large one area-downsampled)."""
 
 from __future__ import annotations
 
@@ -108,21 +108,3 @@ def test_half_size_render_matches_area_downsampling():
         half = posesplat.render(*args_of(s), antialiased=aa).image
         errs[aa] = float((half - down).abs().mean())
     assert errs[True] < 0.5 * errs[False], errs
-
-
-def test_bitwise_identical_across_thread_counts():
-    s = random_scene(9, 3000, 97, 61, sh_degree=2)
-    results = []
-    old = posesplat.get_num_threads()
-    try:
-        for threads in (1, 2, 4):
-            posesplat.set_num_threads(threads)
-            a = with_grad(s)
-            out = posesplat.render(*args_of(a), antialiased=True)
-            _loss(out).backward()
-            results.append([out.image, out.alpha] + [a[k].grad for k in GRAD_KEYS])
-    finally:
-        posesplat.set_num_threads(old)
-    for other in results[1:]:
-        for x, y in zip(results[0], other):
-            assert torch.equal(x, y)
