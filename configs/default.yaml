@@ -112,7 +112,7 @@ optim:
 run:
   log_every: 50           # [0, 1000000] print progress every N steps; 0 = never
   checkpoint_every: 500   # [0, 1000000] write a checkpoint every N steps; 0 = never
-  quiet: false
+  quiet: false            # no progress bar (the command line's --quiet)
 
 rerun:
   enabled: true           # log to a rerun recording

@@ -34,7 +34,7 @@ from .app import (
 )
 from .errors import InputError
 
-SUBCOMMANDS = ("refine", "perturb", "eval", "experiment", "view")  # refine: also without its name
+SUBCOMMANDS = ("refine", "perturb", "eval", "experiment", "view", "config")  # refine: also without its name
 
 
 def _refine_parser() -> argparse.ArgumentParser:
@@ -233,6 +233,58 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 1
 
 
+def _key_help() -> dict[str, str]:
+    """Dotted key -> its comment in configs/default.yaml (where this source tree has that file)."""
+    import re
+
+    from .config import DEFAULT_CONFIG_PATH
+
+    helps: dict[str, str] = {}
+    try:
+        lines = Path(DEFAULT_CONFIG_PATH).read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return helps
+    section, last = None, None
+    for line in lines:
+        if m := re.match(r"^([a-z_]+):\s*(#.*)?$", line):
+            section, last = m.group(1), None
+        elif section and (m := re.match(r"^  ([a-z_0-9]+):[^#]*#\s?(.*)$", line)):
+            last = f"{section}.{m.group(1)}"
+            helps[last] = m.group(2).strip()
+        elif last and (m := re.match(r"^\s{6,}#\s?(.*)$", line)):
+            helps[last] += " " + m.group(1).strip()
+        elif not line.strip().startswith("#"):
+            last = None if not re.match(r"^  [a-z_0-9]+:", line) else last
+    return helps
+
+
+def main_config(argv: Sequence[str]) -> int:
+    import difflib
+    import json
+
+    from .config import Config, key_ranges, to_dict
+
+    p = argparse.ArgumentParser(prog="refine-cameras config",
+                                description="Every config key with its default, range and meaning "
+                                            "(configs/default.yaml is the same, as a file to copy).")
+    p.add_argument("key", nargs="?", help="one dotted key (e.g. optim.steps); default: all of them")
+    p.add_argument("--list", action="store_true", help="list every key (the default)")
+    a = p.parse_args(argv)
+    flat = {f"{section}.{k}": v for section, keys in to_dict(Config()).items() for k, v in keys.items()}
+    if a.key and a.key not in flat:
+        close = difflib.get_close_matches(a.key, list(flat), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        print(f"refine-cameras config: unknown config key {a.key!r}{hint}", file=sys.stderr)
+        return 2
+    ranges, helps = key_ranges(), _key_help()
+    for key in [a.key] if a.key else flat:
+        text = helps.get(key, "")
+        rng = "" if text.startswith(ranges.get(key, "\0")) else ranges.get(key, "")  # the comment gives it first
+        extra = "  ".join(x for x in (rng, text) if x)
+        print(f"{key} = {json.dumps(flat[key])}" + (f"  # {extra}" if extra else ""))
+    return 0
+
+
 def _unknown_command(word: str) -> str | None:
     """The one-line error for a first word that looks like a mistyped subcommand (not an option,
     not a path that exists, close to a subcommand's name), else None."""
@@ -256,6 +308,8 @@ def _dispatch(argv: list[str]) -> int:
         return main_perturb(argv[1:])
     if argv and argv[0] == "eval":
         return main_eval(argv[1:])
+    if argv and argv[0] == "config":
+        return main_config(argv[1:])
     if argv and argv[0] == "experiment":
         from .experiment import main_experiment
 

@@ -107,3 +107,18 @@ def test_imports_point_one_way():
 def test_a_mistyped_command_is_named(capsys):
     assert cli.main(["evall", "x", "y"]) == 2
     assert capsys.readouterr().err.strip() == "refine-cameras: unknown command 'evall' (did you mean 'eval'?)"
+
+
+def test_config_lists_every_key_with_its_default_and_meaning(capsys):
+    from posesplat.config import Config, to_dict
+
+    assert cli.main(["config", "--list"]) == 0
+    lines = {ln.split(" = ", 1)[0]: ln.split(" = ", 1)[1] for ln in capsys.readouterr().out.splitlines()}
+    flat = {f"{s}.{k}": v for s, keys in to_dict(Config()).items() for k, v in keys.items()}
+    assert set(lines) == set(flat)
+    for key, value in flat.items():
+        assert lines[key].startswith(json.dumps(value)), key
+        assert "#" in lines[key], f"{key} has no meaning listed"
+    assert "steps" in lines["optim.steps"].split("#", 1)[1]
+    assert cli.main(["config", "optim.stepz"]) == 2
+    assert "did you mean 'optim.steps'" in capsys.readouterr().err
