@@ -30,10 +30,11 @@ splats:
   max_gaussians: 150000   # (0, 10000000] upper bound on the number of Gaussians
   opacity_reset_every: 0  # [0, 1000000] reset opacities every N steps; 0 = never
   learn_background: true  # a learned constant colour behind the splats (sky, walls beyond the points)
-  antialiased: true       # the 0.3 px^2 blur keeps each Gaussian's weight (Mip-Splatting's 2D filter), so a render
-                          # at 1/s the size matches the photo area-downsampled instead of fattening small splats
-                          # (garden's true splats at 400x300: the intrinsics' photometric optimum 0.17 px from the
-                          # truth, 0.62 px classic; started from the true cameras, rotation 0.022 deg, 0.046 classic)
+  antialiased: false      # the 0.3 px^2 blur keeps each Gaussian's weight (Mip-Splatting's 2D filter), so a render
+                          # at 1/s the size matches the photo area-downsampled. With garden's true splats it moves the
+                          # intrinsics' photometric optimum 4x nearer the truth, but through the whole pipeline garden's
+                          # translation ends 2x further off (0.00035-0.00044 against 0.00018-0.00022) and nothing else
+                          # gains beyond the run-to-run spread (docs/accuracy.md, 2026-12-21 evening)
   lr_means: 1.6e-4        # [0.0, 1e9] learning rate; the same range for all lr_*
   hold_means_until: 0     # [0, 1000000] splat centres held (lr 0) before this step: the cameras move against the SfM geometry
   restart_at: [300, 600, 900, 1200, 1500, 2000]  # each in [1, 1000000]: steps at which the splats start again from the SfM

@@ -150,7 +150,7 @@ class SplatsConfig:
     learn_background: bool = True  # a learned constant colour behind the splats
     # the 0.3 px^2 blur keeps each Gaussian's weight (Mip-Splatting's 2D filter): renders at a lower
     # resolution then match the photos area-downsampled, instead of fattening sub-pixel splats
-    antialiased: bool = True
+    antialiased: bool = False
     lr_means: float = _f(1.6e-4, 0.0, MAX_LR)
     hold_means_until: int = _f(0, 0, MAX_STEPS)  # splat centres stay where they are (the SfM points) before this step
     # steps at which the splats start again from the SfM points (cameras, background, exposure kept):
