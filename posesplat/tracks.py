@@ -217,12 +217,21 @@ class TrackTerm:
 
     def cost(self, index: int, viewmat: torch.Tensor, K: torch.Tensor, delta_px: float = 2.0) -> torch.Tensor:
         """Mean Huber cost (pixels, ``delta_px``) of image ``index``'s reprojection residuals under
-        ``viewmat`` [4,4] and full-resolution ``K`` (fx, fy, cx, cy); 0 for an image without tracks."""
+        ``viewmat`` [4,4] and full-resolution ``K`` (fx, fy, cx, cy), over the points in front of
+        the camera; 0 for an image without any."""
         idx = self.tracks.point[index]
         if len(idx) == 0:
             return viewmat.new_zeros(())
         pc = self.X[idx] @ viewmat[:3, :3].T + viewmat[:3, 3]
-        z = pc[:, 2].clamp_min(1e-9)
+        # a point behind the camera (or nearly at it: 20x nearer than the image's median point) has
+        # no reprojection; left in, its 1/z gradient would drag the camera (fox seed 1: one point
+        # behind two cameras after the initial adjustment turned the focal length 3 % in 300 steps)
+        with torch.no_grad():
+            front = pc[:, 2] > 0.05 * pc[:, 2].median().clamp_min(1e-12)
+        if not bool(front.any()):
+            return viewmat.new_zeros(())
+        pc = pc[front]
+        z = pc[:, 2]
         u = torch.stack([K[0] * pc[:, 0] / z + K[2], K[1] * pc[:, 1] / z + K[3]], 1)
-        r = torch.linalg.norm(u - self.uv[index], dim=1)
+        r = torch.linalg.norm(u - self.uv[index][front], dim=1)
         return torch.where(r <= delta_px, 0.5 * r**2, delta_px * (r - 0.5 * delta_px)).mean()
