@@ -549,3 +549,31 @@ def test_a_step_with_a_non_finite_gradient_changes_nothing_and_is_reported(tmp_p
     assert all(torch.equal(before[k], v.detach()) for k, v in r.splats.params().items())
     assert torch.equal(cams, r.cams.viewmats().detach()) and torch.equal(intr, r.cams.camera_intrinsics().detach())
     assert not r.train_step(2, 2).get("skipped"), "the next step trains again"
+
+
+@pytest.mark.parametrize("bad_round", [0, 1])
+def test_the_initial_adjustment_keeps_the_better_of_its_two_rounds(tmp_path_factory, monkeypatch, bad_round):
+    """The adjustment runs again from points triangulated under its cameras; the round with the
+    lower reprojection error is adopted (here one round is spoiled: its principal point 6 px off)."""
+    import posesplat.refiner as refine_module
+    from posesplat.scene import pinhole_intrinsics, set_pinhole_intrinsics
+
+    real, calls = refine_module.adjust_everything, []
+
+    def spoiled(rec, **kw):
+        out = real(rec, **kw)
+        if len(calls) == bad_round:
+            cam = out.camera(1)
+            fx, fy, cx, cy = pinhole_intrinsics(cam)
+            set_pinhole_intrinsics(cam, fx, fy, cx + 6.0, cy)
+        calls.append(pinhole_intrinsics(out.camera(1)))
+        return out
+
+    monkeypatch.setattr(refine_module, "adjust_everything", spoiled)
+    r = _demo_refiner(tmp_path_factory, [])
+    rounds = r.initial_ba_report["reprojection_px"]["rounds"]
+    assert len(calls) == 2 and len(rounds) == 2
+    assert rounds[bad_round] > rounds[1 - bad_round] + 0.5  # 6 px off shows in the reprojection
+    adopted = pinhole_intrinsics(r.scene.reconstruction.camera(1))
+    assert adopted == pytest.approx(calls[1 - bad_round], abs=1e-9)
+    assert r.initial_ba_report["reprojection_px"]["after"] == pytest.approx(min(rounds))

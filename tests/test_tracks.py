@@ -183,10 +183,8 @@ def test_adjust_everything_frees_the_principal_point_and_keeps_the_frame(demo):
     assert pinhole_intrinsics(held.camera(1))[2:] == pinhole_intrinsics(rec.camera(1))[2:]
 
 
-def test_track_term_is_zero_at_exact_cameras_and_its_gradient_is_right():
-    """TrackTerm's cost vanishes where the keypoints are exact projections, grows when the
-    principal point moves, and autograd's gradient in the principal point matches differences."""
-    from posesplat.tracks import TrackTerm
+def _track_model():
+    """_synthetic()'s points and cameras as a COLMAP model with exact keypoints: (X, V, K, model)."""
     from posesplat.truth import TruthScene, truth_model
 
     X, V, tracks = _synthetic()
@@ -202,6 +200,15 @@ def test_track_term_is_zero_at_exact_cameras_and_its_gradient_is_right():
         for i in range(len(V)):
             track.add_element(i + 1, j)
         rec.add_point3D(X[j].numpy(), track, np.zeros(3, dtype=np.uint8))
+    return X, V, K, rec
+
+
+def test_track_term_is_zero_at_exact_cameras_and_its_gradient_is_right():
+    """TrackTerm's cost vanishes where the keypoints are exact projections, grows when the
+    principal point moves, and autograd's gradient in the principal point matches differences."""
+    from posesplat.tracks import TrackTerm
+
+    X, V, K, rec = _track_model()
     term = TrackTerm(rec, sorted(rec.reg_image_ids()))
     assert float(term.cost(2, V[2], K)) < 1e-12
     Kp = K.clone().requires_grad_(True)
@@ -215,3 +222,23 @@ def test_track_term_is_zero_at_exact_cameras_and_its_gradient_is_right():
         e[k] = h
         fd = (term.cost(2, V[2], moved.detach() + e) - term.cost(2, V[2], moved.detach() - e)) / (2 * h)
         assert float(Kp.grad[k]) == pytest.approx(float(fd), rel=1e-5)
+
+
+def test_track_term_leaves_out_a_point_behind_the_camera():
+    """A track point behind a camera that sees it (as an adjustment from wrong cameras can leave
+    one) carries no reprojection: the cost and its gradient are those of the other points."""
+    from posesplat.tracks import TrackTerm
+
+    X, V, K, rec = _track_model()
+    term = TrackTerm(rec, sorted(rec.reg_image_ids()))
+    moved = K + torch.tensor([3.0, 0.0, 1.5, -0.5], dtype=torch.float64)
+    clean = float(term.cost(2, V[2], moved))
+    # point 7 put behind camera 2, on its optical axis's far side
+    c = -V[2][:3, :3].T @ V[2][:3, 3]
+    term.X[7] = c - 1.5 * (term.X[7] - c)
+    Kp = moved.clone().requires_grad_(True)
+    cost = term.cost(2, V[2], Kp)
+    cost.backward()
+    assert torch.isfinite(Kp.grad).all() and float(Kp.grad.abs().max()) < 1e3
+    # the mean over the 39 others: about the mean over all 40 before (their offsets are alike)
+    assert float(cost.detach()) == pytest.approx(clean, rel=0.05)
