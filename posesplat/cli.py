@@ -14,7 +14,6 @@ Bad input gives one line on stderr naming the file and the problem, and exit sta
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import signal
 import sys

@@ -30,7 +30,7 @@ import numpy as np
 import pycolmap
 import torch
 
-from .gaussians import Splats, load_ply, rgb_to_sh0
+from .gaussians import Splats, load_ply
 from .render import render
 from .scene import image_pose
 
