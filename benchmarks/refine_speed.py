@@ -98,7 +98,7 @@ def instrument(timer: PhaseTimer) -> None:
 
     import torch
 
-    from posesplat import cli, gaussians, refiner, scene, tracks, viz
+    from posesplat import gaussians, refiner, scene, tracks, viz
 
     render = importlib.import_module("posesplat.render")  # the package exports the function of that name
 
@@ -115,12 +115,10 @@ def instrument(timer: PhaseTimer) -> None:
     timer.wrap(render._Project, "backward", "project_backward", static=True)
     timer.wrap(torch.optim.Adam, "step", "adam")
     timer.wrap(scene.Scene, "load", "load")
-    for attr in ("write_refined_model",):
-        timer.wrap(scene, attr, "write")
+    timer.wrap(scene, "write_refined_model", "write")  # run_refine imports these at call time: the wrappers
     timer.wrap(gaussians, "save_ply", "write")
-    for attr in [a for a in vars(viz.RerunLogger) if a.startswith("log")]:
+    for attr in ("on_step", "finish", "close"):
         timer.wrap(viz.RerunLogger, attr, "rerun")
-    del cli  # imported so that run_refine's own function-level imports find the patched modules
 
 
 def child(scene: str, threads: int, sets: list[str]) -> dict:

@@ -252,8 +252,8 @@ def _key_help() -> dict[str, str]:
             helps[last] = m.group(2).strip()
         elif last and (m := re.match(r"^\s{6,}#\s?(.*)$", line)):
             helps[last] += " " + m.group(1).strip()
-        elif not line.strip().startswith("#"):
-            last = None if not re.match(r"^  [a-z_0-9]+:", line) else last
+        else:  # a blank line, a key without a comment, a comment of its own: no continuation
+            last = None
     return helps
 
 

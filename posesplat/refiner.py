@@ -231,32 +231,34 @@ class Refiner:
         names = {im.name: im.image_id for im in scene.images}
         fixed_images = [names[n] for n in c.fixed_images if n in names]
         fixed_cameras = sorted(lone_set | {int(cid) for cid in c.fixed_cameras})
+
         def adjust(model):
             return adjust_everything(model, poses=c.poses, focal=c.focal, principal_point=c.principal_point,
                                      constant_images=fixed_images, constant_cameras=fixed_cameras)
 
+        def finite(model) -> bool:
+            return all(np.isfinite(image_pose(model, iid)).all() for iid in model.reg_image_ids()) and \
+                all(np.isfinite(model.camera(cid).params).all() for cid in model.cameras)
+
         out = adjust(rec)
+        if not finite(out):
+            return {"mode": c.initial_ba, "skipped": "the adjustment gave non-finite cameras"}
         # once more from points triangulated under the adjusted cameras: from the input's points
         # (triangulated from wrong cameras) the first can stop in a local minimum (fox seed 2: the
         # distortion at 0.004 instead of 0.056, the principal point 22 px off; the second reaches
         # the others' 2.1 px) or leave a point behind a camera; where it is not better, the first stays
         rounds = [reprojection_errors(out)["mean"]]
-        if all(np.isfinite(image_pose(out, iid)).all() for iid in out.reg_image_ids()):
-            again = adjust(retriangulated(out))
+        again = adjust(retriangulated(out))
+        if finite(again):
             rounds.append(reprojection_errors(again)["mean"])
             if rounds[1] <= rounds[0]:
                 out = again
-        ok = all(np.isfinite(image_pose(out, iid)).all() for iid in out.reg_image_ids()) and \
-            all(np.isfinite(out.camera(cid).params).all() for cid in out.cameras)
-        if not ok:
-            return {"mode": c.initial_ba, "skipped": "the adjustment gave non-finite cameras"}
         V0 = scene.viewmats()
         before = {cid: [float(v) for v in rec.camera(cid).params] for cid in sorted(rec.cameras)}
         scene.adopt(out)
         moved = rotation_angle_deg(scene.viewmats()[:, :3, :3] @ V0[:, :3, :3].transpose(1, 2))
         return {"mode": c.initial_ba, "held_cameras": fixed_cameras,
-                "reprojection_px": {"before": reprojection_errors(rec)["mean"], "after": reprojection_errors(out)["mean"],
-                                    "rounds": rounds},
+                "reprojection_px": {"before": reprojection_errors(rec)["mean"], "after": min(rounds), "rounds": rounds},
                 "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
                 "cameras": {str(cid): {"before": before[cid], "after": [float(v) for v in out.camera(cid).params]}
                             for cid in sorted(out.cameras)}}
