@@ -171,6 +171,27 @@ void bind_project(nb::module_& m) {
       nb::arg("d_means").none(),
       nb::arg("d_quats").none(), nb::arg("d_scales").none(), nb::arg("d_covars").none(),
       nb::arg("d_sh").none(), nb::arg("d_viewmat").none(), nb::arg("d_intrinsics").none());
+  m.def(
+      "project_jvp",
+      [](Arr<T> means, Arr<T> quats, Arr<T> scales, Arr<T> covars, Arr<T> opacities, Arr<T> sh,
+         int sh_degree, Arr<T> viewmat, Arr<T> intrinsics, int width, int height, double near_plane,
+         bool antialiased, IArr radii, Arr<T> camera_tangents, Arr<T> out) {
+        auto in = project_inputs<T>(means, quats, scales, covars, opacities, sh, sh_degree, viewmat,
+                                    intrinsics, width, height, near_plane, antialiased);
+        check_shape(radii, "radii", {in.n});
+        check_shape(camera_tangents, "camera tangents", {-1, 16});
+        const int dirs = int(camera_tangents.shape(0));
+        if (dirs < 1 || dirs > kMaxJvpDirs)
+          throw std::invalid_argument("camera tangents: 1 to " + std::to_string(kMaxJvpDirs) + " directions");
+        check_shape(out, "splat tangents", {in.n, dirs, 9});
+        ProjectTangents<T> tg{dirs, camera_tangents.data(), radii.data(), out.data()};
+        nb::gil_scoped_release release;
+        project_jvp(in, tg);
+      },
+      nb::arg("means"), nb::arg("quats").none(), nb::arg("scales").none(), nb::arg("covars").none(),
+      nb::arg("opacities"), nb::arg("sh").none(), nb::arg("sh_degree"), nb::arg("viewmat"),
+      nb::arg("intrinsics"), nb::arg("width"), nb::arg("height"), nb::arg("near_plane"),
+      nb::arg("antialiased"), nb::arg("radii"), nb::arg("camera_tangents"), nb::arg("out"));
 }
 
 template <typename T>
@@ -267,6 +288,27 @@ void bind_raster(nb::module_& m) {
       nb::arg("height"), nb::arg("image"), nb::arg("t_final"), nb::arg("g_image"),
       nb::arg("g_tfinal").none(), nb::arg("d_means2d"), nb::arg("d_conics"), nb::arg("d_colors"),
       nb::arg("d_opacities"), nb::arg("d_background").none());
+  m.def(
+      "rasterize_jvp",
+      [](const Binning& bin, Arr<T> means2d, Arr<T> conics, Arr<T> colors, Arr<T> opacities,
+         Arr<T> extents, Arr<T> background, int width, int height, Arr<T> splat_tangents,
+         Arr<T> image_tangents) {
+        auto in = raster_inputs<T>(means2d, conics, colors, opacities, extents, background, width, height);
+        if (bin.gauss_offsets.size() != size_t(in.n + 1) ||
+            bin.tiles_x != (width + kTile - 1) / kTile || bin.tiles_y != (height + kTile - 1) / kTile)
+          throw std::invalid_argument("binning does not belong to these inputs");
+        check_shape(splat_tangents, "splat tangents", {in.n, -1, 9});
+        const int dirs = int(splat_tangents.shape(1));
+        if (dirs < 1 || dirs > kMaxJvpDirs)
+          throw std::invalid_argument("splat tangents: 1 to " + std::to_string(kMaxJvpDirs) + " directions");
+        check_shape(image_tangents, "image tangents", {dirs, height, width, 3});
+        RasterTangents<T> tg{dirs, splat_tangents.data(), image_tangents.data()};
+        nb::gil_scoped_release release;
+        rasterize_jvp(in, bin, tg);
+      },
+      nb::arg("binning"), nb::arg("means2d"), nb::arg("conics"), nb::arg("colors"),
+      nb::arg("opacities"), nb::arg("extents"), nb::arg("background").none(), nb::arg("width"),
+      nb::arg("height"), nb::arg("splat_tangents"), nb::arg("image_tangents"));
 }
 
 template <typename T>

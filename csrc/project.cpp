@@ -482,9 +482,107 @@ void project_backward(const ProjectInputs<T>& in, const ProjectGrads<T>& g) {
     for (int k = 0; k < 4; ++k) g.intrinsics[k] = T(total[12 + k]);
 }
 
+template <typename T>
+void project_jvp(const ProjectInputs<T>& in, const ProjectTangents<T>& tg) {
+  const Camera cam(in);
+  const int dirs = tg.dirs;
+  parallel_for(in.n, kGrain, [&](int64_t b, int64_t e) {
+    Proj P;
+    for (int64_t i = b; i < e; ++i) {
+      T* out = tg.out + size_t(i) * dirs * 9;
+      for (int k = 0; k < dirs * 9; ++k) out[k] = 0;
+      if (tg.radii[i] == 0) continue;
+      project_one(in, cam, i, P);
+      if (!P.visible) continue;
+      const D* p = P.p;
+      const D z = P.pc[2];
+      // Sc = R S3 R^T: dSc = X + X^T, X = dR (S3 R^T); S2 = J Sc J^T: dS2 = Y + Y^T + J dSc J^T
+      D S3Rt[3][3], ScJt[3][2];
+      mul3t(P.S3, cam.R, S3Rt);
+      for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 2; ++c) ScJt[r][c] = P.Sc[r][0] * P.J[c][0] + P.Sc[r][1] * P.J[c][1] + P.Sc[r][2] * P.J[c][2];
+      // colour: the basis and its direction derivatives, once
+      D dir[3] = {0, 0, 0}, len = 1, basis[16], db[16][3];
+      int nb = 0;
+      bool ch_on[3] = {false, false, false};
+      const T* sh = in.sh ? in.sh + int64_t(in.sh_k) * 3 * i : nullptr;
+      if (sh) {
+        view_dir(cam, p, dir, len);
+        nb = sh_basis<D>(in.sh_degree, dir[0], dir[1], dir[2], basis, db);
+        for (int ch = 0; ch < 3; ++ch) {
+          D acc = 0;
+          for (int k = 0; k < nb; ++k) acc += basis[k] * sh[3 * k + ch];
+          ch_on[ch] = acc + D(0.5) > 0;  // the clamp at 0
+        }
+      }
+      for (int k = 0; k < dirs; ++k) {
+        const T* tc = tg.camera + 16 * k;
+        D dR[3][3], dt[3];
+        for (int r = 0; r < 3; ++r) {
+          for (int c = 0; c < 3; ++c) dR[r][c] = tc[3 * r + c];
+          dt[r] = tc[9 + r];
+        }
+        const D dfx = tc[12], dfy = tc[13], dcx = tc[14], dcy = tc[15];
+        D dpc[3];
+        for (int r = 0; r < 3; ++r) dpc[r] = dR[r][0] * p[0] + dR[r][1] * p[1] + dR[r][2] * p[2] + dt[r];
+        const D dz = dpc[2];
+        const D du = (dpc[0] - P.u * dz) / z, dv = (dpc[1] - P.v * dz) / z;
+        T* o = out + 9 * k;
+        o[0] = T(dfx * P.u + cam.fx * du + dcx);
+        o[1] = T(dfy * P.v + cam.fy * dv + dcy);
+        D X[3][3], dSc[3][3];
+        mul3(dR, S3Rt, X);
+        for (int r = 0; r < 3; ++r)
+          for (int c = 0; c < 3; ++c) dSc[r][c] = X[r][c] + X[c][r];
+        D dJ[2][3] = {{dfx / z - P.J[0][0] * dz / z, 0, 0}, {0, dfy / z - P.J[1][1] * dz / z, 0}};
+        // clamped: J02 = (cx - const) / z; free: J02 = -fx u / z (the same for y)
+        dJ[0][2] = P.clamp_x ? dcx / z - P.J[0][2] * dz / z : -(dfx * P.u + cam.fx * du) / z - P.J[0][2] * dz / z;
+        dJ[1][2] = P.clamp_y ? dcy / z - P.J[1][2] * dz / z : -(dfy * P.v + cam.fy * dv) / z - P.J[1][2] * dz / z;
+        D Y[2][2], Z[2][2];
+        for (int r = 0; r < 2; ++r)
+          for (int c = 0; c < 2; ++c) {
+            Y[r][c] = dJ[r][0] * ScJt[0][c] + dJ[r][1] * ScJt[1][c] + dJ[r][2] * ScJt[2][c];
+            D s = 0;
+            for (int l = 0; l < 3; ++l)
+              for (int m = 0; m < 3; ++m) s += P.J[r][l] * dSc[l][m] * P.J[c][m];
+            Z[r][c] = s;
+          }
+        const D da = 2 * Y[0][0] + Z[0][0], dbb = Y[0][1] + Y[1][0] + Z[0][1], dc = 2 * Y[1][1] + Z[1][1];
+        const D ddet = da * P.c + P.a * dc - 2 * P.b * dbb;
+        o[2] = T((dc - P.A * ddet) / P.det);
+        o[3] = T((-dbb - P.B * ddet) / P.det);
+        o[4] = T((da - P.C * ddet) / P.det);
+        if (in.antialiased) {  // opacity x comp, comp = sqrt(det0 / det)
+          const D a0 = P.a - kCov2dBlur, c0 = P.c - kCov2dBlur;
+          const D ddet0 = da * c0 + a0 * dc - 2 * P.b * dbb;
+          o[5] = T(D(in.opacities[i]) * P.comp / 2 * (ddet0 / P.det0 - ddet / P.det));
+        }
+        if (sh) {  // campos = -R^T t; the unit direction to the Gaussian moves with it
+          D ddir[3];
+          for (int c = 0; c < 3; ++c)
+            ddir[c] = dR[0][c] * cam.t[0] + dR[1][c] * cam.t[1] + dR[2][c] * cam.t[2] +
+                      cam.R[0][c] * dt[0] + cam.R[1][c] * dt[1] + cam.R[2][c] * dt[2];
+          const D dot = dir[0] * ddir[0] + dir[1] * ddir[1] + dir[2] * ddir[2];
+          D du3[3];
+          for (int c = 0; c < 3; ++c) du3[c] = (ddir[c] - dir[c] * dot) / len;
+          for (int ch = 0; ch < 3; ++ch) {
+            if (!ch_on[ch]) continue;
+            D s = 0;
+            for (int kk = 0; kk < nb; ++kk)
+              s += sh[3 * kk + ch] * (db[kk][0] * du3[0] + db[kk][1] * du3[1] + db[kk][2] * du3[2]);
+            o[6 + ch] = T(s);
+          }
+        }
+      }
+    }
+  });
+}
+
 template void project_forward<float>(const ProjectInputs<float>&, const ProjectOutputs<float>&);
 template void project_forward<double>(const ProjectInputs<double>&, const ProjectOutputs<double>&);
 template void project_backward<float>(const ProjectInputs<float>&, const ProjectGrads<float>&);
 template void project_backward<double>(const ProjectInputs<double>&, const ProjectGrads<double>&);
+template void project_jvp<float>(const ProjectInputs<float>&, const ProjectTangents<float>&);
+template void project_jvp<double>(const ProjectInputs<double>&, const ProjectTangents<double>&);
 
 }  // namespace posesplat

@@ -60,4 +60,16 @@ struct ProjectGrads {
 template <typename T>
 void project_backward(const ProjectInputs<T>& in, const ProjectGrads<T>& g);
 
+// Forward-mode derivative of the projection along `dirs` camera directions (the splats held).
+template <typename T>
+struct ProjectTangents {
+  int dirs = 0;
+  const T* camera = nullptr;       // [dirs,16]: dR (9, row-major), dt (3), dfx, dfy, dcx, dcy
+  const int32_t* radii = nullptr;  // [N] from the forward
+  T* out = nullptr;  // [N,dirs,9]: d(mx, my, A, B, C, opacity as rasterized, r, g, b); 0 if culled
+};
+
+template <typename T>
+void project_jvp(const ProjectInputs<T>& in, const ProjectTangents<T>& t);
+
 }  // namespace posesplat

@@ -220,6 +220,67 @@ inline void backward_chunk(BackTile<T>& bt, const int p0, const T mx, const T px
   }
 }
 
+// Tangent state of one tile: dT and d colour per direction and pixel.
+template <typename T>
+struct JvpTile {
+  alignas(64) T dT[kMaxJvpDirs][kPix], dC[3][kMaxJvpDirs][kPix];
+};
+
+// One 8-pixel chunk: the forward's replay (as forward_chunk) and then every direction's tangent.
+template <typename T>
+inline void jvp_chunk(T* __restrict Tt, T* __restrict dn, JvpTile<T>& jt, const int p0,
+                      const Splat<T>& s, const T* __restrict ts, const int dirs, const T px0,
+                      const RowConst<T>& rc, T* __restrict stops) {
+  const T amax = T(kAlphaMax);
+  alignas(64) T kx[kLanes], ky[kLanes], hxx[kLanes], hxy[kLanes], hyy[kLanes], eg[kLanes],
+      oeg[kLanes], alb[kLanes], tpl[kLanes], wl[kLanes];
+#pragma omp simd simdlen(8)
+  for (int l = 0; l < kLanes; ++l) {
+    const T dx = s.mx - (px0 + T(l));
+    const T e = comp_exp(power_at(s.A, rc.bdy, rc.cdy, dx));
+    const T oe = s.o * e;
+    const T al = std::min(amax, oe);
+    const T tp = Tt[l];
+    const T nt = tp * (T(1) - al);
+    const bool live = reaches(oe, dn[l]);
+    const bool stop = live & (nt < T(kTStop));
+    const bool blend = live & !stop;
+    const bool grad_o = blend & (oe < amax);  // the 0.99 clamp has zero derivative
+    kx[l] = -(s.A * dx + s.B * rc.dy);
+    ky[l] = -(s.B * dx + s.C * rc.dy);
+    hxx[l] = T(-0.5) * dx * dx;
+    hxy[l] = -(dx * rc.dy);
+    hyy[l] = T(-0.5) * rc.dy * rc.dy;
+    eg[l] = grad_o ? e : T(0);
+    oeg[l] = grad_o ? oe : T(0);
+    alb[l] = blend ? al : T(0);
+    tpl[l] = tp;
+    wl[l] = blend ? al * tp : T(0);
+    Tt[l] = blend ? nt : tp;
+    dn[l] = stop ? T(1) : dn[l];
+    stops[l] += stop ? T(1) : T(0);
+  }
+  for (int k = 0; k < dirs; ++k) {
+    const T* t = ts + 9 * k;
+    T* __restrict dT = jt.dT[k] + p0;
+    T* __restrict d0 = jt.dC[0][k] + p0;
+    T* __restrict d1 = jt.dC[1][k] + p0;
+    T* __restrict d2 = jt.dC[2][k] + p0;
+#pragma omp simd simdlen(8)
+    for (int l = 0; l < kLanes; ++l) {
+      const T dpw = kx[l] * t[0] + ky[l] * t[1] + hxx[l] * t[2] + hxy[l] * t[3] + hyy[l] * t[4];
+      const T dal = eg[l] * t[5] + oeg[l] * dpw;
+      const T dtp = dT[l];
+      const T dw = dal * tpl[l] + alb[l] * dtp;
+      d0[l] += dw * s.col[0] + wl[l] * t[6];
+      d1[l] += dw * s.col[1] + wl[l] * t[7];
+      d2[l] += dw * s.col[2] + wl[l] * t[8];
+      dT[l] = dtp * (T(1) - alb[l]) - tpl[l] * dal;
+    }
+  }
+}
+
+
 }  // namespace
 
 template <typename T>
@@ -372,9 +433,64 @@ void rasterize_backward(const RasterInputs<T>& in, const Binning& bin, const Ras
   }
 }
 
+template <typename T>
+void rasterize_jvp(const RasterInputs<T>& in, const Binning& bin, const RasterTangents<T>& tg) {
+  const std::vector<Splat<T>> splats = pack(in);
+  const int ntiles = bin.tiles_x * bin.tiles_y;
+  const int dirs = tg.dirs;
+  const T bg[3] = {in.background ? in.background[0] : T(0), in.background ? in.background[1] : T(0),
+                   in.background ? in.background[2] : T(0)};
+  const int64_t plane = int64_t(in.width) * in.height * 3;
+  parallel_for(ntiles, 1, [&](int64_t tb, int64_t te) {
+    std::unique_ptr<JvpTile<T>> jtp(new JvpTile<T>);
+    JvpTile<T>& jt = *jtp;
+    alignas(64) T Tt[kPix], dn[kPix];
+    Span rows[kTile];
+    for (int64_t t = tb; t < te; ++t) {
+      const TileBox box = tile_box(int(t), bin.tiles_x, in.width, in.height);
+      int n_done = 0;
+      for (int p = 0; p < kPix; ++p) {
+        const bool inside = box.x0 + p % kTile < box.x1 && box.y0 + p / kTile < box.y1;
+        Tt[p] = 1;
+        dn[p] = inside ? T(0) : T(1);
+        n_done += !inside;
+      }
+      for (int k = 0; k < dirs; ++k)
+        for (int p = 0; p < kPix; ++p) jt.dT[k][p] = jt.dC[0][k][p] = jt.dC[1][k][p] = jt.dC[2][k][p] = 0;
+      const int n_off = n_done;
+      alignas(64) T lane_stops[kLanes] = {0};
+      for (int32_t k = bin.tile_offsets[t]; k < bin.tile_offsets[t + 1] && n_done < kPix; ++k) {
+        const int32_t gid = bin.gauss_ids[k];
+        const Splat<T>& s = splats[gid];
+        const T* ts = tg.splats + size_t(gid) * dirs * 9;
+        const int nrows = footprint_rows(s, box, rows);
+        for (int r = 0; r < nrows; ++r) {
+          const RowConst<T> rc = row_const(s, rows[r].y);
+          for (int c = rows[r].c0; c <= rows[r].c1; ++c) {
+            const int p0 = (rows[r].y - box.y0) * kTile + c * kLanes;
+            const T px0 = T(box.x0 + c * kLanes) + T(0.5);
+            jvp_chunk(Tt + p0, dn + p0, jt, p0, s, ts, dirs, px0, rc, lane_stops);
+          }
+        }
+        n_done = n_off;
+        for (int l = 0; l < kLanes; ++l) n_done += int(lane_stops[l]);
+      }
+      for (int k = 0; k < dirs; ++k)
+        for (int y = box.y0; y < box.y1; ++y)
+          for (int x = box.x0; x < box.x1; ++x) {
+            const int p = (y - box.y0) * kTile + (x - box.x0);
+            T* o = tg.image + k * plane + 3 * (int64_t(y) * in.width + x);
+            for (int c = 0; c < 3; ++c) o[c] = jt.dC[c][k][p] + jt.dT[k][p] * bg[c];
+          }
+    }
+  });
+}
+
 template void rasterize_forward<float>(const RasterInputs<float>&, const Binning&, float*, float*, RasterStats*);
 template void rasterize_forward<double>(const RasterInputs<double>&, const Binning&, double*, double*, RasterStats*);
 template void rasterize_backward<float>(const RasterInputs<float>&, const Binning&, const RasterGrads<float>&);
 template void rasterize_backward<double>(const RasterInputs<double>&, const Binning&, const RasterGrads<double>&);
+template void rasterize_jvp<float>(const RasterInputs<float>&, const Binning&, const RasterTangents<float>&);
+template void rasterize_jvp<double>(const RasterInputs<double>&, const Binning&, const RasterTangents<double>&);
 
 }  // namespace posesplat

@@ -44,4 +44,19 @@ struct RasterGrads {
 template <typename T>
 void rasterize_backward(const RasterInputs<T>& in, const Binning& bin, const RasterGrads<T>& g);
 
+constexpr int kMaxJvpDirs = 16;
+
+// Forward-mode derivative of the image along `dirs` (<= kMaxJvpDirs) directions, given each
+// Gaussian's tangents; the background is held. The forward's branches (clamp, skip, stop) are
+// kept, so this is the derivative of the piecewise-smooth image where it has one.
+template <typename T>
+struct RasterTangents {
+  int dirs = 0;
+  const T* splats = nullptr;  // [N,dirs,9]: d(mx, my, A, B, C, opacity, r, g, b)
+  T* image = nullptr;         // [dirs,H,W,3]
+};
+
+template <typename T>
+void rasterize_jvp(const RasterInputs<T>& in, const Binning& bin, const RasterTangents<T>& t);
+
 }  // namespace posesplat

@@ -6,8 +6,8 @@
 
 from .app import Result, refine
 from .config import load_config
-from .render import get_num_threads, render, set_num_threads
+from .render import get_num_threads, render, render_jvp, set_num_threads
 from .render_output import RenderOutput
 
-__all__ = ["refine", "Result", "load_config", "render", "RenderOutput", "set_num_threads", "get_num_threads"]
+__all__ = ["refine", "Result", "load_config", "render", "render_jvp", "RenderOutput", "set_num_threads", "get_num_threads"]
 __version__ = "0.1.0"

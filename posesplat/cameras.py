@@ -288,6 +288,19 @@ class CameraParams(torch.nn.Module):
         """[4,4] float64 refined T_cw of image ``image_index``."""
         return _mm(se3_exp(self._delta(image_index)), self.viewmats0[image_index])
 
+    def viewmat_jacobian(self, image_index: int) -> torch.Tensor:
+        """[6,4,4] float64 d :meth:`viewmat` / d ``pose_delta[image_index]`` at its current value
+        (per unit of the conditioned parameter; zero for a held image), by autograd."""
+        x = self.pose_delta[image_index].detach()
+        free, V0 = self.pose_free[image_index], self.viewmats0[image_index]
+
+        def viewmat(d: torch.Tensor) -> torch.Tensor:
+            return _mm(se3_exp(d * self.pose_unit * free), V0)
+
+        with torch.enable_grad():
+            J = torch.autograd.functional.jacobian(viewmat, x)  # [4,4,6]
+        return J.permute(2, 0, 1).contiguous()
+
     def viewmats(self) -> torch.Tensor:
         """[N,4,4] float64 refined T_cw of all images (bit for bit those :meth:`viewmat` renders with)."""
         return _mm(se3_exp(self.pose_delta * self.pose_unit * self.pose_free), self.viewmats0)

@@ -223,8 +223,11 @@ class CamerasConfig:
     polish_epochs: int = _f(3, 1, 1000)
     polish_intrinsics: bool = True  # the focal length and principal point move in those epochs too
     # after the last step (and the last polish): Levenberg-Marquardt iterations on each image's
-    # pose with the splats held (13 renders per iteration and image); 0 = none
+    # pose with the splats held; 0 = none
     lm_iterations: int = _f(2, 0, 1000)
+    # its Jacobian: exact, from one forward-mode pass of the renderer (render_jvp), or by central
+    # differences of half a (conditioned) pixel (12 renders)
+    lm_jacobian: Literal["exact", "differences"] = "exact"
     # after that: the poses (and focal lengths) re-adjusted to the model's own feature tracks, a
     # bundle adjustment with the points triangulated from the cameras and the principal points
     # held where the photometric fit put them (the tracks hardly pin those); none | poses | poses+focal.

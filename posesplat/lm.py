@@ -2,9 +2,10 @@
 
 The joint Adam steps move a camera along its weak directions (e.g. orbiting the object: a turn
 and a sideways shift that almost cancel in the image) only slowly. With the splats held, one
-image's pose is a small least-squares problem: its 6 columns of the Jacobian cost 12 renders
-(central differences), and a damped Gauss-Newton step then moves along every direction at once,
-the weak ones included.
+image's pose is a small least-squares problem: its 6 columns of the Jacobian come from one
+forward-mode pass of the renderer (:func:`posesplat.render_jvp`) or cost 12 renders by central
+differences, and a damped Gauss-Newton step then moves along every direction at once, the weak
+ones included.
 """
 
 from __future__ import annotations
@@ -34,7 +35,9 @@ def huber_cost(r: torch.Tensor, threshold: float) -> float:
 
 def levenberg_marquardt(residual: Callable[[torch.Tensor], Optional[torch.Tensor]], x0: torch.Tensor, *,
                         iterations: int = 3, fd_step: float = 0.5, damping: float = 1e-3,
-                        max_tries: int = 6, huber_k: float = 2.0) -> tuple[torch.Tensor, float, float]:
+                        max_tries: int = 6, huber_k: float = 2.0,
+                        jacobian: Optional[Callable[[torch.Tensor], torch.Tensor]] = None,
+                        ) -> tuple[torch.Tensor, float, float]:
     """Minimise the mean Huber loss of ``residual(x)`` from ``x0`` (iteratively reweighted
     Gauss-Newton steps, a step kept only where it lowers that loss).
 
@@ -45,8 +48,10 @@ def levenberg_marquardt(residual: Callable[[torch.Tensor], Optional[torch.Tensor
             similar change for each (posesplat's conditioned camera units: ~0.5 px).
         huber_k: the Huber threshold in robust sigmas of the residuals at ``x0`` (then held, so
             that every iteration lowers one and the same loss).
-        iterations: Jacobian evaluations (each costs 2P + 1..max_tries residuals).
-        fd_step: central-difference step in the units of x.
+        iterations: Jacobian evaluations (each costs 2P + 1..max_tries residuals, or one
+            ``jacobian`` call + 1..max_tries residuals).
+        fd_step: central-difference step in the units of x (unused with ``jacobian``).
+        jacobian: x [P] -> [M, P] d residual / d x at x, exactly; None: central differences.
         damping: initial lambda of the diagonal (Marquardt) damping; x0.3 after an accepted step,
             x10 after a rejected one.
     Returns:
@@ -62,15 +67,18 @@ def levenberg_marquardt(residual: Callable[[torch.Tensor], Optional[torch.Tensor
     cost0 = cost = huber_cost(r, c)
     lam = damping
     for _ in range(iterations):
-        cols = []
-        for k in range(x.numel()):
-            e = torch.zeros_like(x)
-            e[k] = fd_step
-            rp, rm = residual(x + e), residual(x - e)
-            if rp is None or rm is None:
-                return x, cost0, cost
-            cols.append((rp.to(torch.float64).reshape(-1) - rm.to(torch.float64).reshape(-1)) / (2 * fd_step))
-        J = torch.stack(cols, 1)  # [M, P]
+        if jacobian is not None:
+            J = jacobian(x).to(torch.float64)
+        else:
+            cols = []
+            for k in range(x.numel()):
+                e = torch.zeros_like(x)
+                e[k] = fd_step
+                rp, rm = residual(x + e), residual(x - e)
+                if rp is None or rm is None:
+                    return x, cost0, cost
+                cols.append((rp.to(torch.float64).reshape(-1) - rm.to(torch.float64).reshape(-1)) / (2 * fd_step))
+            J = torch.stack(cols, 1)  # [M, P]
         if not bool(torch.isfinite(J).all()):
             break
         w = huber_weights(r, c)

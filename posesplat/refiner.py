@@ -26,7 +26,7 @@ from .gaussians import Densifier, MCMCDensifier, Splats, active_sh_degree
 from .lm import levenberg_marquardt
 from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale,
                       with_cameras)
-from .render import render, set_num_threads
+from .render import render, render_jvp, set_num_threads
 from .scene import Scene, image_pose, pinhole_intrinsics, points3d
 from .ssim import WINDOW as _SSIM_WINDOW
 from .ssim import ssim_map
@@ -553,13 +553,34 @@ class Refiner:
                 r = img - target
                 return (r if weights is None else r * weights[0]).reshape(-1)
 
+            def jacobian(x: torch.Tensor) -> torch.Tensor:
+                cams.pose_delta[index] = x
+                return self._pose_jacobian(index, target, weights)
+
             self._check_stop("in the pose LM")
-            x, before, after = levenberg_marquardt(residual, x0, iterations=self.cfg.cameras.lm_iterations)
+            exact = self.cfg.cameras.lm_jacobian == "exact"
+            x, before, after = levenberg_marquardt(residual, x0, iterations=self.cfg.cameras.lm_iterations,
+                                                   jacobian=jacobian if exact else None)
             cams.pose_delta[index] = x
             self.lm_costs.append((before, after))
             if self.on_phase is not None:
                 self.on_phase("poses (LM)", index + 1, len(self.scene))
         self.lm_s += time.perf_counter() - t0
+
+    def _pose_jacobian(self, index: int, target: torch.Tensor, weights) -> torch.Tensor:
+        """[h*w*3, 6] d (render_view's colour - target, weighted) / d pose_delta[index], from one
+        forward-mode render at the size of ``target``."""
+        h, w = target.shape[:2]
+        V, K = self.cams(index, size=(w, h))
+        dV = self.cams.viewmat_jacobian(index)
+        _, d = render_jvp(*self.splats.render_args(), V.float().contiguous(), K.float().contiguous(), w, h,
+                          self.background, viewmat_tangents=dV.float(), sh_degree=self.splats.sh_degree,
+                          antialiased=self.cfg.splats.antialiased)  # [6,h,w,3]
+        if self.exposure is not None:
+            d = d @ (self.exposure[index] + torch.eye(3, 4))[:, :3].T
+        if weights is not None:
+            d = d * weights[0]
+        return d.reshape(d.shape[0], -1).T
 
     def _reject(self, step: int, index: int, why: str) -> None:
         """Record a rejected step; many in a short while stop the run with a diagnosis."""

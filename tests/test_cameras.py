@@ -241,6 +241,28 @@ def test_gradcheck_camera_params():
     assert torch.equal(V, cp.viewmat(1)) and torch.equal(K, cp.intrinsics(1, 3.0))
 
 
+def test_viewmat_jacobian_matches_central_differences_and_respects_held_images():
+    cp = _small_params()
+    with torch.no_grad():
+        cp.pose_delta[1] = torch.tensor([0.02, -0.01, 0.03, 0.1, -0.2, 0.05], dtype=torch.float64)
+        cp.pose_unit[:] = torch.tensor([0.5, 0.5, 0.5, 0.01, 0.01, 0.01], dtype=torch.float64)
+    J = cp.viewmat_jacobian(1)
+    x0 = cp.pose_delta[1].detach().clone()
+    for k in range(6):
+        e = torch.zeros(6, dtype=torch.float64)
+        e[k] = 1e-6
+        with torch.no_grad():
+            cp.pose_delta[1] = x0 + e
+            Vp = cp.viewmat(1)
+            cp.pose_delta[1] = x0 - e
+            Vm = cp.viewmat(1)
+            cp.pose_delta[1] = x0
+        assert torch.allclose(J[k], (Vp - Vm) / 2e-6, atol=1e-8), k
+        assert float(J[k].abs().max()) > 1e-3
+    cp.set_fixed_images([1])
+    assert torch.equal(cp.viewmat_jacobian(1), torch.zeros(6, 4, 4, dtype=torch.float64))
+
+
 def _project(cp: CameraParams, i: int, X: torch.Tensor) -> torch.Tensor:
     T = cp.viewmat(i)
     K = cp.intrinsics(i)

@@ -128,10 +128,12 @@ def test_a_resumed_run_with_camera_polish_ends_bit_for_bit_as_an_uninterrupted_o
     assert whole.report["time_s"]["camera_polish"] > 0 and whole.report["time_s"]["camera_lm"] > 0
 
 
-def test_pose_lm_moves_only_the_free_poses_and_brings_a_knocked_pose_back(tmp_path_factory, monkeypatch):
+@pytest.mark.parametrize("jacobian", ["exact", "differences"])
+def test_pose_lm_moves_only_the_free_poses_and_brings_a_knocked_pose_back(tmp_path_factory, monkeypatch, jacobian):
     """Image 0's target is rendered from the trained splats at its trained pose, so that pose is
     the exact optimum; knocked off it by ~2 px of motion, LM must come back to it."""
-    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=0", "cameras.lm_iterations=4"])
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=0", "cameras.lm_iterations=4",
+                                         f"cameras.lm_jacobian={jacobian}"])
     for step in range(60):
         r.train_step(step, step % len(r.scene))
     r.cams.set_fixed_images([1])
@@ -155,6 +157,41 @@ def test_pose_lm_moves_only_the_free_poses_and_brings_a_knocked_pose_back(tmp_pa
     back = float(torch.linalg.norm(r.cams.pose_delta[0].detach() - trained[0]))
     assert back < 0.05 * float(torch.linalg.norm(knock)), back
     assert r.lm_costs[0][1] < 0.01 * r.lm_costs[0][0], r.lm_costs[0]
+
+
+def test_pose_lm_exact_jacobian_agrees_with_the_lm_central_differences(tmp_path_factory):
+    """The LM's exact Jacobian (render_jvp through the pose parametrisation and the exposure)
+    against the central differences it replaces (half a conditioned pixel). They are not the same
+    thing: a Gaussian ends at alpha 1/255, and a finite step sees that edge move, which the
+    derivative of the smooth part does not; on the demo the two differ by 10-20 % per column
+    (0.5-0.8 with a step of 0.01, where the edges dominate). An exposure gain of 0.6 that the
+    Jacobian forgot would put every gradient ratio near 1.7."""
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=0", "optim.exposure=true"])
+    for step in range(30):
+        r.train_step(step, step % len(r.scene))
+    index = 2
+    with torch.no_grad():
+        r.exposure[index, :, :3] -= 0.4 * torch.eye(3)
+        target = r._target(index, 1)
+        weights = r._weights(index, 1, target)
+        J = r._pose_jacobian(index, target, weights).double()
+        x0 = r.cams.pose_delta[index].detach().clone()
+
+        def residual(x):
+            r.cams.pose_delta[index] = x
+            img = r.render_view(index, 1)[2]
+            return ((img - target) if weights is None else (img - target) * weights[0]).reshape(-1).double()
+
+        r0 = residual(x0)
+        for k in range(6):
+            e = torch.zeros(6, dtype=torch.float64)
+            e[k] = 0.5
+            fd = (residual(x0 + e) - residual(x0 - e)) / 1.0
+            rel = float(torch.linalg.norm(fd - J[:, k]) / torch.linalg.norm(fd))
+            ratio = float(fd @ r0) / float(J[:, k] @ r0)
+            assert rel < 0.3, f"column {k}: relative difference {rel:.3g}"
+            assert 0.8 < ratio < 1.3, f"column {k}: gradient ratio {ratio:.3g}"
+        r.cams.pose_delta[index] = x0
 
 
 def test_pose_lm_runs_once_after_the_loop_and_lands_in_the_report(tmp_path_factory, monkeypatch):
