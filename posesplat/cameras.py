@@ -290,16 +290,22 @@ class CameraParams(torch.nn.Module):
 
     def viewmat_jacobian(self, image_index: int) -> torch.Tensor:
         """[6,4,4] float64 d :meth:`viewmat` / d ``pose_delta[image_index]`` at its current value
-        (per unit of the conditioned parameter; zero for a held image), by autograd."""
-        x = self.pose_delta[image_index].detach()
-        free, V0 = self.pose_free[image_index], self.viewmats0[image_index]
+        (per unit of the conditioned parameter; zero for a held image).
 
-        def viewmat(d: torch.Tensor) -> torch.Tensor:
-            return _mm(se3_exp(d * self.pose_unit * free), V0)
+        d/de exp(A + e E) is the upper-right block of exp([[A, E], [0, A]]) (Van Loan), so one
+        batched 8x8 matrix exponential gives all 6 directions exactly (to rounding)."""
+        scale = self.pose_unit * self.pose_free[image_index]  # [6]
+        xi = (self.pose_delta[image_index].detach() * scale).to(torch.float64)
 
-        with torch.enable_grad():
-            J = torch.autograd.functional.jacobian(viewmat, x)  # [4,4,6]
-        return J.permute(2, 0, 1).contiguous()
+        def hat4(v: torch.Tensor) -> torch.Tensor:  # [..., 6] (rho, theta) -> [..., 4, 4]
+            top = torch.cat([so3_hat(v[..., 3:]), v[..., :3, None]], -1)
+            return torch.cat([top, torch.zeros(*v.shape[:-1], 1, 4, dtype=v.dtype)], -2)
+
+        A = hat4(xi).expand(6, 4, 4)
+        E = hat4(torch.diag(scale.to(torch.float64)))
+        M = torch.zeros(6, 8, 8, dtype=torch.float64)
+        M[:, :4, :4], M[:, :4, 4:], M[:, 4:, 4:] = A, E, A
+        return _mm(torch.linalg.matrix_exp(M)[:, :4, 4:], self.viewmats0[image_index].expand(6, 4, 4))
 
     def viewmats(self) -> torch.Tensor:
         """[N,4,4] float64 refined T_cw of all images (bit for bit those :meth:`viewmat` renders with)."""
