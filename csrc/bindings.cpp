@@ -290,13 +290,14 @@ void bind_raster(nb::module_& m) {
       nb::arg("d_opacities"), nb::arg("d_background").none());
   m.def(
       "rasterize_jvp",
-      [](const Binning& bin, Arr<T> means2d, Arr<T> conics, Arr<T> colors, Arr<T> opacities,
-         Arr<T> extents, Arr<T> background, int width, int height, Arr<T> splat_tangents,
-         Arr<T> image_tangents) {
+      [](Arr<T> means2d, Arr<T> conics, Arr<T> colors, Arr<T> opacities, Arr<T> extents,
+         Arr<T> depths, IArr radii, Arr<T> background, int width, int height, Arr<T> image,
+         Arr<T> t_final, Arr<T> splat_tangents, Arr<T> image_tangents) {
         auto in = raster_inputs<T>(means2d, conics, colors, opacities, extents, background, width, height);
-        if (bin.gauss_offsets.size() != size_t(in.n + 1) ||
-            bin.tiles_x != (width + kTile - 1) / kTile || bin.tiles_y != (height + kTile - 1) / kTile)
-          throw std::invalid_argument("binning does not belong to these inputs");
+        check_shape(depths, "depths", {in.n});
+        check_shape(radii, "radii", {in.n});
+        check_shape(image, "image", {height, width, 3});
+        check_shape(t_final, "t_final", {height, width});
         check_shape(splat_tangents, "splat tangents", {in.n, -1, 9});
         const int dirs = int(splat_tangents.shape(1));
         if (dirs < 1 || dirs > kMaxJvpDirs)
@@ -304,11 +305,15 @@ void bind_raster(nb::module_& m) {
         check_shape(image_tangents, "image tangents", {dirs, height, width, 3});
         RasterTangents<T> tg{dirs, splat_tangents.data(), image_tangents.data()};
         nb::gil_scoped_release release;
-        rasterize_jvp(in, bin, tg);
+        Binning bin;
+        bin_gaussians(in.n, in.means2d, in.conics, in.extents, depths.data(), in.opacities,
+                      radii.data(), width, height, bin);
+        rasterize_jvp(in, bin, tg, image.data(), t_final.data());
       },
-      nb::arg("binning"), nb::arg("means2d"), nb::arg("conics"), nb::arg("colors"),
-      nb::arg("opacities"), nb::arg("extents"), nb::arg("background").none(), nb::arg("width"),
-      nb::arg("height"), nb::arg("splat_tangents"), nb::arg("image_tangents"));
+      nb::arg("means2d"), nb::arg("conics"), nb::arg("colors"), nb::arg("opacities"),
+      nb::arg("extents"), nb::arg("depths"), nb::arg("radii"), nb::arg("background").none(),
+      nb::arg("width"), nb::arg("height"), nb::arg("image"), nb::arg("t_final"),
+      nb::arg("splat_tangents"), nb::arg("image_tangents"));
 }
 
 template <typename T>

@@ -227,18 +227,23 @@ struct JvpTile {
 };
 
 // One 8-pixel chunk: the forward's replay (as forward_chunk) and then every direction's tangent.
+// The splat's numbers come by value, as in forward_chunk: read through a reference, GCC does not
+// if-convert the replay and leaves it scalar.
 template <typename T>
-inline void jvp_chunk(T* __restrict Tt, T* __restrict dn, JvpTile<T>& jt, const int p0,
-                      const Splat<T>& s, const T* __restrict ts, const int dirs, const T px0,
-                      const RowConst<T>& rc, T* __restrict stops) {
+inline void jvp_chunk(T* __restrict Tt, T* __restrict Cr, T* __restrict Cg, T* __restrict Cb,
+                      T* __restrict dn, JvpTile<T>& jt, const int p0,
+                      const T mx, const T px0, const T A, const T B, const T C, const T dy,
+                      const T bdy, const T cdy, const T o, const T cr, const T cg, const T cb,
+                      const T* __restrict ts, const int dirs, T* __restrict stops) {
   const T amax = T(kAlphaMax);
-  alignas(64) T kx[kLanes], ky[kLanes], hxx[kLanes], hxy[kLanes], hyy[kLanes], eg[kLanes],
-      oeg[kLanes], alb[kLanes], tpl[kLanes], wl[kLanes];
+  alignas(64) T kx[kLanes], ky[kLanes], hxx[kLanes], hxy[kLanes], eg[kLanes], oeg[kLanes],
+      alb[kLanes], tpl[kLanes], wl[kLanes], st[kLanes];
+  const T hyy = T(-0.5) * dy * dy;
 #pragma omp simd simdlen(8)
   for (int l = 0; l < kLanes; ++l) {
-    const T dx = s.mx - (px0 + T(l));
-    const T e = comp_exp(power_at(s.A, rc.bdy, rc.cdy, dx));
-    const T oe = s.o * e;
+    const T dx = mx - (px0 + T(l));
+    const T e = comp_exp(power_at(A, bdy, cdy, dx));
+    const T oe = o * e;
     const T al = std::min(amax, oe);
     const T tp = Tt[l];
     const T nt = tp * (T(1) - al);
@@ -246,40 +251,45 @@ inline void jvp_chunk(T* __restrict Tt, T* __restrict dn, JvpTile<T>& jt, const 
     const bool stop = live & (nt < T(kTStop));
     const bool blend = live & !stop;
     const bool grad_o = blend & (oe < amax);  // the 0.99 clamp has zero derivative
-    kx[l] = -(s.A * dx + s.B * rc.dy);
-    ky[l] = -(s.B * dx + s.C * rc.dy);
+    const T w = blend ? al * tp : T(0);
+    Cr[l] += w * cr;
+    Cg[l] += w * cg;
+    Cb[l] += w * cb;
+    kx[l] = -(A * dx + B * dy);
+    ky[l] = -(B * dx + C * dy);
     hxx[l] = T(-0.5) * dx * dx;
-    hxy[l] = -(dx * rc.dy);
-    hyy[l] = T(-0.5) * rc.dy * rc.dy;
+    hxy[l] = -(dx * dy);
     eg[l] = grad_o ? e : T(0);
     oeg[l] = grad_o ? oe : T(0);
     alb[l] = blend ? al : T(0);
     tpl[l] = tp;
-    wl[l] = blend ? al * tp : T(0);
+    wl[l] = w;
     Tt[l] = blend ? nt : tp;
     dn[l] = stop ? T(1) : dn[l];
-    stops[l] += stop ? T(1) : T(0);
+    st[l] = stop ? T(1) : T(0);
   }
+  for (int l = 0; l < kLanes; ++l) stops[l] += st[l];  // apart: inside, GCC leaves the replay scalar
   for (int k = 0; k < dirs; ++k) {
     const T* t = ts + 9 * k;
+    const T t0 = t[0], t1 = t[1], t2 = t[2], t3 = t[3], t4 = t[4] * hyy, t5 = t[5], t6 = t[6],
+            t7 = t[7], t8 = t[8];
     T* __restrict dT = jt.dT[k] + p0;
     T* __restrict d0 = jt.dC[0][k] + p0;
     T* __restrict d1 = jt.dC[1][k] + p0;
     T* __restrict d2 = jt.dC[2][k] + p0;
 #pragma omp simd simdlen(8)
     for (int l = 0; l < kLanes; ++l) {
-      const T dpw = kx[l] * t[0] + ky[l] * t[1] + hxx[l] * t[2] + hxy[l] * t[3] + hyy[l] * t[4];
-      const T dal = eg[l] * t[5] + oeg[l] * dpw;
+      const T dpw = kx[l] * t0 + ky[l] * t1 + hxx[l] * t2 + hxy[l] * t3 + t4;
+      const T dal = eg[l] * t5 + oeg[l] * dpw;
       const T dtp = dT[l];
       const T dw = dal * tpl[l] + alb[l] * dtp;
-      d0[l] += dw * s.col[0] + wl[l] * t[6];
-      d1[l] += dw * s.col[1] + wl[l] * t[7];
-      d2[l] += dw * s.col[2] + wl[l] * t[8];
+      d0[l] += dw * cr + wl[l] * t6;
+      d1[l] += dw * cg + wl[l] * t7;
+      d2[l] += dw * cb + wl[l] * t8;
       dT[l] = dtp * (T(1) - alb[l]) - tpl[l] * dal;
     }
   }
 }
-
 
 }  // namespace
 
@@ -434,7 +444,8 @@ void rasterize_backward(const RasterInputs<T>& in, const Binning& bin, const Ras
 }
 
 template <typename T>
-void rasterize_jvp(const RasterInputs<T>& in, const Binning& bin, const RasterTangents<T>& tg) {
+void rasterize_jvp(const RasterInputs<T>& in, const Binning& bin, const RasterTangents<T>& tg, T* image,
+                   T* t_final) {
   const std::vector<Splat<T>> splats = pack(in);
   const int ntiles = bin.tiles_x * bin.tiles_y;
   const int dirs = tg.dirs;
@@ -444,7 +455,7 @@ void rasterize_jvp(const RasterInputs<T>& in, const Binning& bin, const RasterTa
   parallel_for(ntiles, 1, [&](int64_t tb, int64_t te) {
     std::unique_ptr<JvpTile<T>> jtp(new JvpTile<T>);
     JvpTile<T>& jt = *jtp;
-    alignas(64) T Tt[kPix], dn[kPix];
+    alignas(64) T Tt[kPix], Cr[kPix], Cg[kPix], Cb[kPix], dn[kPix];
     Span rows[kTile];
     for (int64_t t = tb; t < te; ++t) {
       const TileBox box = tile_box(int(t), bin.tiles_x, in.width, in.height);
@@ -452,6 +463,7 @@ void rasterize_jvp(const RasterInputs<T>& in, const Binning& bin, const RasterTa
       for (int p = 0; p < kPix; ++p) {
         const bool inside = box.x0 + p % kTile < box.x1 && box.y0 + p / kTile < box.y1;
         Tt[p] = 1;
+        Cr[p] = Cg[p] = Cb[p] = 0;
         dn[p] = inside ? T(0) : T(1);
         n_done += !inside;
       }
@@ -469,12 +481,22 @@ void rasterize_jvp(const RasterInputs<T>& in, const Binning& bin, const RasterTa
           for (int c = rows[r].c0; c <= rows[r].c1; ++c) {
             const int p0 = (rows[r].y - box.y0) * kTile + c * kLanes;
             const T px0 = T(box.x0 + c * kLanes) + T(0.5);
-            jvp_chunk(Tt + p0, dn + p0, jt, p0, s, ts, dirs, px0, rc, lane_stops);
+            jvp_chunk(Tt + p0, Cr + p0, Cg + p0, Cb + p0, dn + p0, jt, p0, s.mx, px0, s.A, s.B, s.C, rc.dy, rc.bdy, rc.cdy, s.o,
+                      s.col[0], s.col[1], s.col[2], ts, dirs, lane_stops);
           }
         }
         n_done = n_off;
         for (int l = 0; l < kLanes; ++l) n_done += int(lane_stops[l]);
       }
+      for (int y = box.y0; y < box.y1; ++y)
+        for (int x = box.x0; x < box.x1; ++x) {  // as rasterize_forward, bit for bit
+          const int p = (y - box.y0) * kTile + (x - box.x0);
+          const int64_t o = int64_t(y) * in.width + x;
+          image[3 * o] = Cr[p] + Tt[p] * bg[0];
+          image[3 * o + 1] = Cg[p] + Tt[p] * bg[1];
+          image[3 * o + 2] = Cb[p] + Tt[p] * bg[2];
+          t_final[o] = Tt[p];
+        }
       for (int k = 0; k < dirs; ++k)
         for (int y = box.y0; y < box.y1; ++y)
           for (int x = box.x0; x < box.x1; ++x) {
@@ -490,7 +512,7 @@ template void rasterize_forward<float>(const RasterInputs<float>&, const Binning
 template void rasterize_forward<double>(const RasterInputs<double>&, const Binning&, double*, double*, RasterStats*);
 template void rasterize_backward<float>(const RasterInputs<float>&, const Binning&, const RasterGrads<float>&);
 template void rasterize_backward<double>(const RasterInputs<double>&, const Binning&, const RasterGrads<double>&);
-template void rasterize_jvp<float>(const RasterInputs<float>&, const Binning&, const RasterTangents<float>&);
-template void rasterize_jvp<double>(const RasterInputs<double>&, const Binning&, const RasterTangents<double>&);
+template void rasterize_jvp<float>(const RasterInputs<float>&, const Binning&, const RasterTangents<float>&, float*, float*);
+template void rasterize_jvp<double>(const RasterInputs<double>&, const Binning&, const RasterTangents<double>&, double*, double*);
 
 }  // namespace posesplat

@@ -56,7 +56,9 @@ struct RasterTangents {
   T* image = nullptr;         // [dirs,H,W,3]
 };
 
+// Also writes the image and final transmittance, bit for bit those of rasterize_forward.
 template <typename T>
-void rasterize_jvp(const RasterInputs<T>& in, const Binning& bin, const RasterTangents<T>& t);
+void rasterize_jvp(const RasterInputs<T>& in, const Binning& bin, const RasterTangents<T>& t, T* image,
+                   T* t_final);
 
 }  // namespace posesplat

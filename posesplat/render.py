@@ -337,17 +337,16 @@ def render_jvp(
         means, quats, scales, covars, opacities, sh, viewmat, intrinsics, width, height, degree,
         float(near), bool(antialiased))
     rgb_colors = colors if sh is None else sh_colors
-    alphas = opacities * comp if antialiased else opacities
-    image, t_final, binning, _, _ = _rasterize(
-        means2d, conics, rgb_colors, alphas, background, extents, depths, radii, width, height)
+    alphas = (opacities * comp if antialiased else opacities).contiguous()
     splat_t = torch.empty((means.shape[0], d, 9), dtype=dtype)
     _C.project_jvp(
         _raw(means), _raw(quats), _raw(scales), _raw(covars), _raw(opacities), _raw(sh), degree,
         _raw(viewmat), _raw(intrinsics), width, height, float(near), bool(antialiased), radii,
         cam.contiguous(), splat_t)
+    image = torch.empty((height, width, 3), dtype=dtype)
+    t_final = torch.empty((height, width), dtype=dtype)
     dimage = torch.empty((d, height, width, 3), dtype=dtype)
-    _C.rasterize_jvp(binning, _raw(means2d), _raw(conics), _raw(rgb_colors.contiguous()),
-                     _raw(alphas.contiguous()), _raw(extents), _raw(background), width, height,
-                     splat_t, dimage)
+    _C.rasterize_jvp(_raw(means2d), _raw(conics), _raw(rgb_colors.contiguous()), _raw(alphas), _raw(extents),
+                     _raw(depths), radii, _raw(background), width, height, image, t_final, splat_t, dimage)
     out = RenderOutput(image=image, alpha=1.0 - t_final, radii=radii, means2d=means2d, depths=depths)
     return out, dimage

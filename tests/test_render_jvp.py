@@ -65,7 +65,9 @@ def test_float32_close_to_float64(antialiased):
     s = random_scene(3, 500, sh_degree=1)
     s64 = {k: (v.double() if isinstance(v, torch.Tensor) else v) for k, v in s.items()}
     dV, dK = _directions(s["viewmat"])
-    _, d32 = posesplat.render_jvp(*args_of(s), viewmat_tangents=dV, intrinsics_tangents=dK, antialiased=antialiased)
+    out, d32 = posesplat.render_jvp(*args_of(s), viewmat_tangents=dV, intrinsics_tangents=dK, antialiased=antialiased)
+    plain = posesplat.render(*args_of(s), antialiased=antialiased)
+    assert torch.equal(out.image, plain.image) and torch.equal(out.alpha, plain.alpha), "not the forward's bits"
     _, d64 = posesplat.render_jvp(*args_of(s64), viewmat_tangents=dV.double(), intrinsics_tangents=dK.double(),
                                   antialiased=antialiased)
     for k in range(10):
