@@ -84,6 +84,7 @@ cameras:
   lm_iterations: 2        # [0, 1000] at the end, Levenberg-Marquardt iterations on each image's pose, splats held; 0 = none
                           # (skipped when final_ba moves the poses: it would overwrite them)
   lm_jacobian: exact      # the pose LM's Jacobian: exact (one forward-mode render pass) | differences (12 renders)
+  lm_intrinsics: false    # the LM moves every camera's focal lengths and principal point too, jointly with the poses
   final_ba: none          # at the end, the poses (and focal lengths) re-adjusted to the model's own feature tracks:
                           # a bundle adjustment, points triangulated from the cameras (never points3D), the
                           # principal points held where the photometric fit put them; none | poses | poses+focal |

@@ -336,6 +336,27 @@ class CameraParams(torch.nn.Module):
             return K
         return K * torch.tensor([sx, sy, sx, sy], dtype=K.dtype, device=K.device)
 
+    def intrinsics_jacobian(self, image_index: int, size: Sequence[int] | None = None) -> torch.Tensor:
+        """[4,4] float64 d :meth:`intrinsics` (fx, fy, cx, cy at ``size``, columns) / d its
+        camera's (log_focal_delta[0], log_focal_delta[1], pp_delta[0], pp_delta[1]) (rows), at their
+        current values (zero rows for a held camera, and for log_focal_delta[1] where the focal is tied)."""
+        row = int(self.camera_index[image_index])
+        K = self.camera_intrinsics()[row].detach()
+        W, H = (float(v) for v in self.sizes[row].tolist())
+        free = float(self.intr_free[row, 0])
+        fu, pu = self.focal_unit * free, self.pp_unit * free
+        J = torch.zeros(4, 4, dtype=torch.float64)
+        J[0, 0] = K[0] * fu[0]
+        if bool(self.tie_focal[row]):
+            J[0, 1] = K[1] * fu[0]
+        else:
+            J[1, 1] = K[1] * fu[1]
+        J[2, 2], J[3, 3] = pu[0] * W, pu[1] * H
+        if size is not None:
+            sx, sy = size[0] / W, size[1] / H
+            J = J * torch.tensor([sx, sy, sx, sy], dtype=torch.float64)
+        return J
+
     # --- export ---------------------------------------------------------------------------
     @torch.no_grad()
     def export_viewmats(self) -> dict[int, np.ndarray]:

@@ -228,6 +228,9 @@ class CamerasConfig:
     # its Jacobian: exact, from one forward-mode pass of the renderer (render_jvp), or by central
     # differences of half a (conditioned) pixel (12 renders)
     lm_jacobian: Literal["exact", "differences"] = "exact"
+    # the LM moves every camera's focal lengths and principal point too, jointly with all the
+    # poses (the poses eliminated per image; exact Jacobians whatever lm_jacobian says)
+    lm_intrinsics: bool = False
     # after that: the poses (and focal lengths) re-adjusted to the model's own feature tracks, a
     # bundle adjustment with the points triangulated from the cameras and the principal points
     # held where the photometric fit put them (the tracks hardly pin those); none | poses | poses+focal.

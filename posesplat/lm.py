@@ -10,11 +10,11 @@ ones included.
 
 from __future__ import annotations
 
-from typing import Callable, Optional
+from typing import Callable, Optional, Sequence
 
 import torch
 
-__all__ = ["robust_scale", "huber_weights", "huber_cost", "levenberg_marquardt"]
+__all__ = ["robust_scale", "huber_weights", "huber_cost", "levenberg_marquardt", "block_levenberg_marquardt"]
 
 
 def robust_scale(r: torch.Tensor) -> float:
@@ -99,3 +99,101 @@ def levenberg_marquardt(residual: Callable[[torch.Tensor], Optional[torch.Tensor
         if not moved:
             break
     return x, cost0, cost
+
+
+def _huber_sum(r: torch.Tensor, threshold: float) -> float:
+    return huber_cost(r, threshold) * r.numel()
+
+
+def block_levenberg_marquardt(group_of: Sequence[int], x0: torch.Tensor, y0: torch.Tensor,
+                              residual: Callable[[int, torch.Tensor, torch.Tensor], Optional[torch.Tensor]],
+                              jacobian: Callable[[int, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]],
+                              *, y_active: Optional[torch.Tensor] = None, iterations: int = 3,
+                              damping: float = 1e-3, max_tries: int = 6, huber_k: float = 2.0,
+                              ) -> tuple[torch.Tensor, torch.Tensor, float, float]:
+    """Levenberg-Marquardt on blocks that share group parameters: block i has its own x_i [P]
+    and its group's y_g [Q] (g = group_of[i]); its residuals depend on those two alone (an image's
+    pose and its camera's intrinsics). Each step eliminates the x's (Schur complement), solves for
+    the y's, then back-substitutes; it is kept only where it lowers the mean Huber loss of all the
+    residuals.
+
+    Args:
+        group_of: [n] group index of each block.
+        x0: [n,P] float64 block parameters; y0: [G,Q] float64 group parameters.
+        residual: (i, x_i, y_g) -> residuals [M_i], or None where not acceptable (deterministic).
+        jacobian: (i, x_i, y_g) -> (d r_i / d x_i [M_i,P], d r_i / d y_g [M_i,Q]), exact.
+        y_active: [G,Q] bool, the group parameters that move (None: all).
+        iterations, damping, max_tries, huber_k: as :func:`levenberg_marquardt` (one Huber
+            threshold per block, from its residuals at the start).
+    Returns:
+        (x [n,P], y [G,Q], loss at the start, loss at the end): mean Huber losses over all
+        residuals; the start's values (the same tensors' values) when no step lowered it.
+    """
+    x = x0.detach().to(torch.float64).clone()
+    y = y0.detach().to(torch.float64).clone()
+    n, P = x.shape
+    G, Q = y.shape
+    active = torch.ones(G, Q, dtype=torch.bool) if y_active is None else y_active.to(torch.bool)
+
+    def evaluate(xs: torch.Tensor, ys: torch.Tensor):
+        rs = []
+        for i in range(n):
+            r = residual(i, xs[i], ys[group_of[i]])
+            if r is None or not bool(torch.isfinite(r).all()):
+                return None
+            rs.append(r.detach().to(torch.float64).reshape(-1))
+        return rs
+
+    rs = evaluate(x, y)
+    if rs is None:
+        return x, y, float("nan"), float("nan")
+    thresholds = [huber_k * robust_scale(r) for r in rs]
+    count = sum(r.numel() for r in rs)
+
+    def total(rs_) -> float:
+        return sum(_huber_sum(r, c) for r, c in zip(rs_, thresholds)) / count
+
+    cost0 = cost = total(rs)
+    lam = damping
+    for _ in range(iterations):
+        Hxx, Hxy, gx = [], [], []
+        Hyy = torch.zeros(G, Q, Q, dtype=torch.float64)
+        gy = torch.zeros(G, Q, dtype=torch.float64)
+        for i in range(n):
+            Jx, Jy = (J.to(torch.float64) for J in jacobian(i, x[i], y[group_of[i]]))
+            w = huber_weights(rs[i], thresholds[i])
+            wJx, wJy = w[:, None] * Jx, w[:, None] * Jy
+            Hxx.append(Jx.T @ wJx)
+            Hxy.append(wJx.T @ Jy)
+            gx.append(wJx.T @ rs[i])
+            Hyy[group_of[i]] += Jy.T @ wJy
+            gy[group_of[i]] += wJy.T @ rs[i]
+        if not all(bool(torch.isfinite(h).all()) for h in Hxx + Hxy) or not bool(torch.isfinite(Hyy).all()):
+            break
+        moved = False
+        for _ in range(max_tries):
+            S, b, inv = Hyy.clone(), gy.clone(), []
+            for g in range(G):
+                S[g] += lam * torch.diag(torch.diag(Hyy[g]).clamp_min(1e-12))
+            for i in range(n):
+                A = Hxx[i] + lam * torch.diag(torch.diag(Hxx[i]).clamp_min(1e-12))
+                Ai = torch.linalg.inv(A)
+                inv.append(Ai)
+                S[group_of[i]] -= Hxy[i].T @ Ai @ Hxy[i]
+                b[group_of[i]] -= Hxy[i].T @ (Ai @ gx[i])
+            dy = torch.zeros(G, Q, dtype=torch.float64)
+            for g in range(G):
+                a = active[g]
+                if bool(a.any()):
+                    dy[g, a] = -torch.linalg.solve(S[g][a][:, a], b[g][a])
+            dx = torch.stack([-(inv[i] @ (gx[i] + Hxy[i] @ dy[group_of[i]])) for i in range(n)])
+            rn = evaluate(x + dx, y + dy)
+            if rn is not None:
+                cn = total(rn)
+                if cn < cost:  # NaN compares False: a non-finite render is a rejected step
+                    x, y, rs, cost, lam, moved = x + dx, y + dy, rn, cn, lam * 0.3, True
+                    break
+            lam *= 10
+        if not moved:
+            break
+    return x, y, cost0, cost

@@ -23,7 +23,7 @@ from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
 from .config import Config
 from .gauge import camera_similarity
 from .gaussians import Densifier, MCMCDensifier, Splats, active_sh_degree
-from .lm import levenberg_marquardt
+from .lm import block_levenberg_marquardt, levenberg_marquardt
 from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale,
                       with_cameras)
 from .render import render, render_jvp, set_num_threads
@@ -567,15 +567,76 @@ class Refiner:
                 self.on_phase("poses (LM)", index + 1, len(self.scene))
         self.lm_s += time.perf_counter() - t0
 
+    @torch.no_grad()
+    def lm_cameras(self) -> None:
+        """``cameras.lm_iterations`` Levenberg-Marquardt iterations on every image's pose and
+        every camera's focal lengths and principal point together
+        (:func:`posesplat.lm.block_levenberg_marquardt`: the poses eliminated per image, the shared
+        intrinsics solved, exact Jacobians from :func:`posesplat.render_jvp`), the splats,
+        background and exposure held, at the working resolution. Cameras that one image alone
+        sees, held cameras and groups switched off (``cameras.focal``, ``cameras.principal_point``)
+        keep their intrinsics."""
+        t0 = time.perf_counter()
+        cams, c = self.cams, self.cfg.cameras
+        n = len(self.scene)
+        group_of = [int(g) for g in cams.camera_index.tolist()]
+        G = cams.num_cameras
+        active = torch.zeros(G, 4, dtype=torch.bool)
+        free = (cams.intr_free[:, 0] > 0) & ~self.lone_cameras
+        active[:, 0] = free & c.focal
+        active[:, 1] = free & c.focal & ~cams.tie_focal
+        active[:, 2:] = (free & c.principal_point)[:, None]
+        targets = [self._target(i, 1) for i in range(n)]
+        weights = [self._weights(i, 1, targets[i]) for i in range(n)]
+
+        def put(i: int, x: torch.Tensor, y: torch.Tensor) -> None:
+            g = group_of[i]
+            cams.pose_delta[i] = x
+            cams.log_focal_delta[g] = y[:2]
+            cams.pp_delta[g] = y[2:]
+
+        def residual(i: int, x: torch.Tensor, y: torch.Tensor):
+            put(i, x, y)
+            if bool(self._behind_the_scene(i)[0]):
+                return None
+            _, _, img = self.render_view(i, 1)
+            r = img - targets[i]
+            return (r if weights[i] is None else r * weights[i][0]).reshape(-1)
+
+        def jacobian(i: int, x: torch.Tensor, y: torch.Tensor):
+            put(i, x, y)
+            J = self._camera_jacobian(i, targets[i], weights[i], intrinsics=True)  # [M, 10]
+            return J[:, :6], J[:, 6:]
+
+        self._check_stop("in the camera LM")
+        x0 = cams.pose_delta.detach().clone()
+        y0 = torch.cat([cams.log_focal_delta.detach(), cams.pp_delta.detach()], 1)
+        x, y, before, after = block_levenberg_marquardt(group_of, x0, y0, residual, jacobian, y_active=active,
+                                                        iterations=c.lm_iterations)
+        cams.pose_delta.copy_(x)
+        cams.log_focal_delta.copy_(y[:, :2])
+        cams.pp_delta.copy_(y[:, 2:])
+        self.lm_costs = [(before, after)]
+        self.lm_s += time.perf_counter() - t0
+
     def _pose_jacobian(self, index: int, target: torch.Tensor, weights) -> torch.Tensor:
-        """[h*w*3, 6] d (render_view's colour - target, weighted) / d pose_delta[index], from one
-        forward-mode render at the size of ``target``."""
+        """[h*w*3, 6] d (render_view's colour - target, weighted) / d pose_delta[index]."""
+        return self._camera_jacobian(index, target, weights)
+
+    def _camera_jacobian(self, index: int, target: torch.Tensor, weights, intrinsics: bool = False) -> torch.Tensor:
+        """[h*w*3, 6] d (render_view's colour - target, weighted) / d pose_delta[index] (and with
+        ``intrinsics`` [h*w*3, 10]: then d / d its camera's log_focal_delta (2) and pp_delta (2)),
+        from one forward-mode render at the size of ``target``."""
         h, w = target.shape[:2]
         V, K = self.cams(index, size=(w, h))
         dV = self.cams.viewmat_jacobian(index)
+        dK = None
+        if intrinsics:
+            dV = torch.cat([dV, torch.zeros(4, 4, 4, dtype=dV.dtype)])
+            dK = torch.cat([torch.zeros(6, 4, dtype=torch.float64), self.cams.intrinsics_jacobian(index, (w, h))]).float()
         _, d = render_jvp(*self.splats.render_args(), V.float().contiguous(), K.float().contiguous(), w, h,
-                          self.background, viewmat_tangents=dV.float(), sh_degree=self.splats.sh_degree,
-                          antialiased=self.cfg.splats.antialiased)  # [6,h,w,3]
+                          self.background, viewmat_tangents=dV.float(), intrinsics_tangents=dK,
+                          sh_degree=self.splats.sh_degree, antialiased=self.cfg.splats.antialiased)  # [D,h,w,3]
         if self.exposure is not None:
             d = d @ (self.exposure[index] + torch.eye(3, 4))[:, :3].T
         if weights is not None:
@@ -678,7 +739,10 @@ class Refiner:
             self.elapsed = time.perf_counter() - t0
         ba_poses, ba_focal = self._final_ba_moves()
         if cfg.cameras.lm_iterations and cfg.cameras.poses and self.step >= cfg.cameras.warmup and not ba_poses:
-            self.lm_poses()
+            if cfg.cameras.lm_intrinsics:
+                self.lm_cameras()
+            else:
+                self.lm_poses()
             self.elapsed = time.perf_counter() - t0
         self._check_stop("after the pose LM")
         if ba_poses or ba_focal:

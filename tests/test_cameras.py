@@ -263,6 +263,30 @@ def test_viewmat_jacobian_matches_central_differences_and_respects_held_images()
     assert torch.equal(cp.viewmat_jacobian(1), torch.zeros(6, 4, 4, dtype=torch.float64))
 
 
+@pytest.mark.parametrize("tie", [False, True])
+def test_intrinsics_jacobian_matches_autograd(tie):
+    cp = _small_params()
+    with torch.no_grad():
+        cp.tie_focal[:] = tie
+        cp.log_focal_delta[:] = torch.tensor([0.01, -0.02], dtype=torch.float64)
+        cp.pp_delta[:] = torch.tensor([0.003, -0.001], dtype=torch.float64)
+        cp.focal_unit[:] = torch.tensor([0.002, 0.003], dtype=torch.float64)
+        cp.pp_unit[:] = torch.tensor([0.004, 0.005], dtype=torch.float64)
+    for i, size in ((0, None), (1, (37, 23))):
+        row = int(cp.camera_index[i])
+        lf0, pp0 = cp.log_focal_delta.detach().clone(), cp.pp_delta.detach().clone()
+
+        def K(p):
+            lf, pp = lf0.clone(), pp0.clone()
+            lf[row], pp[row] = p[:2], p[2:]
+            return torch.func.functional_call(cp, {"log_focal_delta": lf, "pp_delta": pp}, (i, 1.0, size))[1]
+
+        want = torch.autograd.functional.jacobian(K, torch.cat([lf0[row], pp0[row]])).T
+        assert torch.allclose(cp.intrinsics_jacobian(i, size), want, atol=1e-12), (i, tie)
+    cp.set_fixed_cameras([int(cp.camera_index[0])])
+    assert torch.equal(cp.intrinsics_jacobian(0), torch.zeros(4, 4, dtype=torch.float64))
+
+
 def _project(cp: CameraParams, i: int, X: torch.Tensor) -> torch.Tensor:
     T = cp.viewmat(i)
     K = cp.intrinsics(i)
