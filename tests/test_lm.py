@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from posesplat.lm import huber_cost, huber_weights, levenberg_marquardt, robust_scale
+from posesplat.lm import block_levenberg_marquardt, huber_cost, huber_weights, levenberg_marquardt, robust_scale
 
 T = torch.linspace(0, 2, 40, dtype=torch.float64)
 
@@ -61,3 +61,51 @@ def test_no_lower_cost_leaves_the_start_as_it_was():
     assert torch.equal(x, x0) and before == after == 0.0
     x, before, after = levenberg_marquardt(lambda x: None, x0)
     assert torch.equal(x, x0) and np.isnan(before)
+
+
+def _block_problem(seed=0, n=6, groups=(0, 0, 1, 1, 1, 0)):
+    """Blocks i with x_i = (rate, offset) and groups g with y_g = (scale, slope):
+    r_i(t) = y0 exp(x0 t) + x1 + y1 t - data_i(t)."""
+    g = torch.Generator().manual_seed(seed)
+    xt = torch.stack([-0.5 - torch.rand(n, generator=g, dtype=torch.float64),
+                      torch.randn(n, generator=g, dtype=torch.float64)], 1)
+    yt = torch.tensor([[1.5, 0.3], [0.8, -0.2]], dtype=torch.float64)
+    data = [yt[groups[i], 0] * torch.exp(xt[i, 0] * T) + xt[i, 1] + yt[groups[i], 1] * T for i in range(n)]
+
+    def residual(i, x, y):
+        return y[0] * torch.exp(x[0] * T) + x[1] + y[1] * T - data[i]
+
+    def jacobian(i, x, y):
+        e = torch.exp(x[0] * T)
+        return torch.stack([y[0] * T * e, torch.ones_like(T)], 1), torch.stack([e, T], 1)
+
+    return xt, yt, residual, jacobian, list(groups)
+
+
+def test_block_lm_recovers_the_shared_and_the_own_parameters():
+    xt, yt, residual, jacobian, groups = _block_problem()
+    x0 = xt + torch.tensor([0.2, -0.3], dtype=torch.float64)
+    y0 = yt * torch.tensor([1.3, 0.0], dtype=torch.float64)
+    x, y, before, after = block_levenberg_marquardt(groups, x0, y0, residual, jacobian, iterations=40)
+    assert torch.allclose(x, xt, atol=1e-6) and torch.allclose(y, yt, atol=1e-6), (x - xt, y - yt)
+    assert after < 1e-12 < before
+
+
+def test_block_lm_holds_the_inactive_group_parameters():
+    xt, yt, residual, jacobian, groups = _block_problem(1)
+    y0 = yt.clone()
+    y0[1, 1] = 0.5  # wrong, but held
+    active = torch.ones(2, 2, dtype=torch.bool)
+    active[1, 1] = False
+    x, y, before, after = block_levenberg_marquardt(groups, xt + 0.1, y0, residual, jacobian, y_active=active,
+                                                    iterations=20)
+    assert float(y[1, 1]) == 0.5
+    assert after < before
+    assert torch.allclose(y[0], yt[0], atol=1e-6), "group 0 has all it needs"
+
+
+def test_block_lm_an_unacceptable_start_comes_back_unchanged():
+    xt, yt, residual, jacobian, groups = _block_problem(2)
+    bad = lambda i, x, y: None if i == 3 else residual(i, x, y)
+    x, y, before, after = block_levenberg_marquardt(groups, xt, yt, bad, jacobian)
+    assert torch.equal(x, xt) and torch.equal(y, yt) and before != before and after != after

@@ -159,6 +159,33 @@ def test_pose_lm_moves_only_the_free_poses_and_brings_a_knocked_pose_back(tmp_pa
     assert r.lm_costs[0][1] < 0.01 * r.lm_costs[0][0], r.lm_costs[0]
 
 
+def test_camera_lm_brings_knocked_intrinsics_and_poses_back(tmp_path_factory, monkeypatch):
+    """Every target rendered from the trained splats at the trained cameras, so those are the
+    exact optimum; the joint LM (cameras.lm_intrinsics) must undo a knock of the focal length,
+    the principal point and every pose, and leave the splats alone."""
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=0", "cameras.lm_iterations=6", "cameras.lm_intrinsics=true"])
+    for step in range(60):
+        r.train_step(step, step % len(r.scene))
+    with torch.no_grad():
+        exact = [r.render_view(i, 1)[2].detach().clone() for i in range(len(r.scene))]
+    monkeypatch.setattr(r, "_target", lambda i, f: exact[i] if f == 1 else None)
+    poses, K = r.cams.pose_delta.detach().clone(), r.cams.camera_intrinsics().detach().clone()
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        r.cams.pose_delta += 0.5 * torch.randn(r.cams.pose_delta.shape, generator=g, dtype=torch.float64)
+        r.cams.log_focal_delta += 0.004 / r.cams.focal_unit  # +0.4 %
+        r.cams.pp_delta += torch.tensor([1.5, -1.0], dtype=torch.float64) / r.cams.sizes[0] / r.cams.pp_unit
+    knocked = r.cams.camera_intrinsics().detach().clone()
+    splats = {k: v.detach().clone() for k, v in r.splats.params().items()}
+    r.lm_cameras()
+    assert all(torch.equal(v, splats[k]) for k, v in r.splats.params().items()), "the splats moved"
+    got = r.cams.camera_intrinsics().detach()
+    assert float((got - K).abs().max()) < 0.1 * float((knocked - K).abs().max()), (K, knocked, got)
+    assert float((r.cams.pose_delta.detach() - poses).abs().max()) < 0.05
+    before, after = r.lm_costs[0]
+    assert after < 0.01 * before
+
+
 def test_pose_lm_exact_jacobian_agrees_with_the_lm_central_differences(tmp_path_factory):
     """The LM's exact Jacobian (render_jvp through the pose parametrisation and the exposure)
     against the central differences it replaces (half a conditioned pixel). They are not the same
