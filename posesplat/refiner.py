@@ -22,7 +22,8 @@ import torch.nn.functional as F
 from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
 from .config import Config
 from .gauge import camera_similarity
-from .gaussians import Densifier, MCMCDensifier, Splats, active_sh_degree
+from .densify import make_strategy
+from .gaussians import Splats, active_sh_degree
 from .lm import block_levenberg_marquardt, levenberg_marquardt
 from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale,
                       with_cameras)
@@ -188,14 +189,7 @@ class Refiner:
             n = len(scene)
             self.exposure = torch.zeros(n, 3, 4, dtype=torch.float32, requires_grad=True)  # delta of [A|b]
             self.exp_opt = torch.optim.Adam([self.exposure], lr=1e-3)
-        if s.strategy == "3dgs":
-            self.densifier = Densifier(s.grad_threshold_ndc, prune_opacity=s.prune_opacity,
-                                       max_gaussians=s.max_gaussians, generator=self.gen)
-        elif s.strategy == "mcmc":
-            self.densifier = MCMCDensifier(cap_max=s.max_gaussians, min_opacity=s.prune_opacity,
-                                           generator=self.gen)
-        else:
-            self.densifier = None
+        self.densifier = make_strategy(s, self.gen)
         self._weight_cache: dict = {}  # (camera id, pyramid factor) -> the loss's pixel weights
         self.track_term = (TrackTerm(scene.reconstruction, [im.image_id for im in scene.images])
                            if cfg.cameras.track_weight > 0 and self.cam_opt is not None else None)
@@ -301,8 +295,7 @@ class Refiner:
         if self.track_term is not None:
             self.track_term.retriangulate(self.cams.viewmats().detach())
         self.opt = self._splat_optimizer()
-        if isinstance(self.densifier, Densifier):
-            self.densifier.reset_stats(len(self.splats))
+        self.densifier.restart(len(self.splats))
 
     def _splat_optimizer(self) -> torch.optim.Adam:
         s = self.cfg.splats
@@ -416,8 +409,9 @@ class Refiner:
             row = self.cams.camera_index[index]
             loss = loss + cfg.cameras.track_weight * self.track_term.cost(
                 index, self.cams.viewmat(index), self.cams.camera_intrinsics()[row])
-        if isinstance(self.densifier, MCMCDensifier):
-            loss = loss + self.densifier.regularizer(self.splats)
+        extra = self.densifier.loss_term(self.splats)
+        if extra is not None:
+            loss = loss + extra
         self._zero_grad()
         loss.backward()
         info = {"step": step, "image": index, "loss": float(loss.detach()), "factor": factor, "sh_degree": degree}
@@ -426,9 +420,7 @@ class Refiner:
             self._zero_grad()
             info["skipped"] = True
             return info
-        if isinstance(self.densifier, Densifier):
-            h, w = target.shape[:2]
-            self.densifier.update(out, grad_scale=0.5 * max(w, h))  # NDC units, as 3DGS
+        self.densifier.after_backward(self.splats, out, (target.shape[1], target.shape[0]))
         self.opt.step()
         if not splats_only and self.cam_opt is not None and step >= cfg.cameras.warmup:
             if not self._step_cameras(self.cam_opt, step):
@@ -668,16 +660,11 @@ class Refiner:
 
     def _densify(self, step: int) -> None:
         s = self.cfg.splats
-        if self.densifier is None or step < s.densify_from or step > s.densify_until:
+        if step < s.densify_from or step > s.densify_until:
             return
         if (step - s.densify_from) % s.densify_every or step == s.densify_from:
             return
-        if isinstance(self.densifier, Densifier):
-            self.densifier.step(self.splats, self.opt, self.scene_scale)
-            if s.opacity_reset_every and step % s.opacity_reset_every == 0:
-                self.densifier.reset_opacity(self.splats, self.opt)
-        else:
-            self.densifier.step(self.splats, self.opt)
+        self.densifier.densify(self.splats, self.opt, step, self.scene_scale)
 
     @torch.no_grad()
     def evaluate(self, refined: bool = True) -> dict:
@@ -877,11 +864,6 @@ class Refiner:
     def state_dict(self) -> dict:
         """Everything the loop needs to continue bit for bit: plain tensors, numbers, lists, dicts
         (loadable with ``torch.load(weights_only=True)``)."""
-        d = self.densifier
-        dens = None
-        if isinstance(d, Densifier) and d.grad_accum is not None:
-            dens = {"grad_accum": d.grad_accum, "count": d.count, "max_radii": d.max_radii,
-                    "image_size": list(d.image_size) if d.image_size else None}
         return {
             "format": 1, "step": self.step, "elapsed": self.elapsed, "order": list(self.order),
             "splats": {k: v.detach().clone() for k, v in self.splats.params().items()},
@@ -891,7 +873,7 @@ class Refiner:
             "cam_opt": self.cam_opt.state_dict() if self.cam_opt is not None else None,
             "exposure": self.exposure.detach().clone() if self.exposure is not None else None,
             "exp_opt": self.exp_opt.state_dict() if self.exposure is not None else None,
-            "densifier": dens,
+            "densifier": self.densifier.state_dict(),
             "gen": self.gen.get_state(),
             "skipped": self.skipped, "warmup_eval": self.warmup_eval, "polish_s": self.polish_s,
             "lm_s": self.lm_s,
@@ -915,11 +897,7 @@ class Refiner:
             with torch.no_grad():
                 self.exposure.copy_(st["exposure"])
             self.exp_opt.load_state_dict(st["exp_opt"])
-        if isinstance(self.densifier, Densifier) and st["densifier"] is not None:
-            dd = st["densifier"]
-            self.densifier.grad_accum, self.densifier.count = dd["grad_accum"], dd["count"]
-            self.densifier.max_radii = dd["max_radii"]
-            self.densifier.image_size = tuple(dd["image_size"]) if dd["image_size"] else None
+        self.densifier.load_state_dict(st["densifier"])
         self.gen.set_state(st["gen"])
         self.step, self.elapsed, self.order = int(st["step"]), float(st["elapsed"]), list(st["order"])
         self.skipped, self.warmup_eval = list(st["skipped"]), st["warmup_eval"]

@@ -11,8 +11,9 @@ import torch
 
 import posesplat
 from posesplat.conventions import SH_C0, SH_C1
+from posesplat.densify import Densifier, MCMCDensifier
 from posesplat.gaussians import (
-    DEFAULT_LRS, PARAM_NAMES, Densifier, MCMCDensifier, Splats, active_sh_degree, edit_splats,
+    DEFAULT_LRS, PARAM_NAMES, Splats, active_sh_degree, edit_splats,
     load_ply, ply_field_names, reset_opacity, save_ply, sh0_to_rgb,
 )
 from posesplat.render_output import RenderOutput
