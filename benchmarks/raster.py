@@ -74,7 +74,7 @@ def measure(renderer, args_fwd, args_bwd, runs: int) -> dict:
 
 def tile_stats(args_fwd) -> dict:
     """Work figures of one forward (tile-list entries, pairs evaluated, pairs blended)."""
-    from posesplat.render import _Project, _Rasterize  # the wrapper's own counters
+    from posesplat.render import _Project  # the wrapper's own counters
 
     with torch.no_grad():
         means, quats, scales, opac, colors, viewmat, K, w, h = args_fwd

@@ -61,7 +61,7 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     small = th2 < _SMALL_THETA2
     th2_safe = torch.where(small, torch.ones_like(th2), th2)
     th = torch.sqrt(th2_safe)
-    s, c = torch.sin(th), torch.cos(th)
+    s = torch.sin(th)
     t2, t4, t6 = th2, th2 * th2, th2 * th2 * th2
     A = torch.where(small, 1 - t2 / 6 + t4 / 120 - t6 / 5040, s / th)
     half = torch.sin(0.5 * th)

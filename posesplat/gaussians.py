@@ -51,7 +51,6 @@ import torch
 from torch import nn
 
 from .conventions import SH_C0
-from .render_output import RenderOutput
 
 __all__ = [
     "PARAM_NAMES",

@@ -421,7 +421,7 @@ def gradcheck_scene(seed, sh_degree=None, with_clamp=True):
     if with_clamp:
         # Gaussian 0 sits right of the frustum margin (u > (1.15 W - cx) / fx) but its footprint
         # reaches into the image: the J clamp is active and its bounds depend on fx and cx.
-        width, (fx, fy, cx, cy) = scene["width"], scene["intrinsics"].tolist()
+        width, (fx, _fy, cx, _cy) = scene["width"], scene["intrinsics"].tolist()
         p_cam = torch.tensor([(1.5 * width - cx) / fx * 2.0, 0.3, 2.0], dtype=F64)
         rot, trans = scene["viewmat"][:3, :3], scene["viewmat"][:3, 3]
         scene["means"][0] = rot.T @ (p_cam - trans)
