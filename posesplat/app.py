@@ -35,7 +35,7 @@ from .atomic import temp_dir
 from .environment import describe
 from .errors import DiskFullError, InputError, not_a_regular_file
 
-__all__ = ["refine", "Result", "SCHEMA_VERSION", "DEMO_OVERRIDES", "run_refine", "write_model", "checkpoint_path", "demo_scene", "is_user_error",
+__all__ = ["refine", "Result", "SCHEMA_VERSION", "DEMO_OVERRIDES", "run_refine", "launch_workers", "write_model", "checkpoint_path", "demo_scene", "is_user_error",
            "write_json", "received_signals", "check_out"]
 
 
@@ -290,19 +290,88 @@ def _progress(cfg, quiet: bool):
 def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False, rerun: bool = True,
                rerun_live: Optional[Sequence[str]] = None, reference: Optional[Path] = None,
                resume: bool = False) -> dict:
-    """Load, refine, write ``out/{sparse/0, splats.ply, report.json, config.yaml}``; returns the report."""
-    from .config import dump_yaml, to_dict
-    from .gaussians import save_ply
-    from .refiner import Interrupted, Refiner
-    from .scene import Scene, load_model, write_refined_model
+    """Load, refine, write ``out/{sparse/0, splats.ply, report.json, config.yaml}``; returns the report.
 
-    t_start = time.perf_counter()
-    check_out(out, [("model folder", Path(model)), ("images folder", Path(images))])
+    Under torchrun (WORLD_SIZE > 1) every rank refines (:mod:`posesplat.distributed`) and rank 0
+    alone writes; the other ranks return an empty report."""
+    from .distributed import World
+
+    world = World.from_env()
+    try:
+        if not world.main:
+            return _run_worker(model, images, cfg, world, resume)
+        return _run_main(model, images, out, cfg, world, quiet=quiet, rerun=rerun, rerun_live=rerun_live,
+                         reference=reference, resume=resume)
+    finally:
+        world.close()
+
+
+def launch_workers(n: int, argv: Sequence[str]) -> int:
+    """``refine-cameras ... --workers N``: the same command in N processes on this machine through
+    torchrun's launcher (``torch.distributed.launcher``; each process sees WORLD_SIZE and joins
+    the group), rank 0 writing. A worker that fails or dies stops the others; returns the exit
+    status (the first failed worker's, 2 for one that died of a signal)."""
+    import logging
+    import uuid
+
+    from torch.distributed.elastic.multiprocessing.api import SignalException
+    from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
+    from torch.distributed.launcher.api import LaunchConfig, elastic_launch
+
+    logging.getLogger("torch.distributed.elastic").setLevel(logging.CRITICAL)  # its reports: one line below
+    config = LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=int(n), run_id=f"posesplat-{uuid.uuid4().hex[:8]}",
+                          rdzv_backend="c10d", rdzv_endpoint="localhost:0", max_restarts=0, monitor_interval=0.2,
+                          start_method="spawn")
+    try:
+        elastic_launch(config, sys.executable)("-m", "posesplat.cli", *argv)
+    except ChildFailedError as e:
+        rank, failure = e.get_first_failure()
+        code = int(failure.exitcode)
+        if code > 0:  # it said why itself (one line), or was stopped by a signal (128 + n)
+            return code
+        print(f"refine-cameras: error: worker {rank} of {n} died (signal {-code}); the others were stopped",
+              file=sys.stderr)
+        return 2
+    except SignalException as e:
+        return 128 + int(e.sigval)
+    return 0
+
+
+def _load_scene(model: Path, images: Path, cfg):
+    """(scene, cfg with the downscale it chose)."""
+    from .scene import Scene
+
     scene = Scene.load(model, images, downscale=cfg.data.downscale, cache_bytes=cfg.data.cache_mb << 20,
                        min_long_side=cfg.data.min_long_side)
     scene.check_refinable()
     if cfg.data.downscale == 0:  # auto: the run's config (config.yaml, the report) says what it chose
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, downscale=scene.downscale))
+    return scene, cfg
+
+
+def _run_worker(model: Path, images: Path, cfg, world, resume: bool) -> dict:
+    """A rank other than 0: the same refinement, nothing written (rank 0 checkpoints and writes)."""
+    from .refiner import Refiner
+
+    scene, cfg = _load_scene(model, images, cfg)
+    refiner = Refiner(scene, cfg, world=world)
+    state = world.broadcast(None) if resume else None
+    if state is not None:
+        refiner.load_state_dict(state)
+    refiner.run()
+    return {}
+
+
+def _run_main(model: Path, images: Path, out: Path, cfg, world, *, quiet: bool, rerun: bool,
+              rerun_live: Optional[Sequence[str]], reference: Optional[Path], resume: bool) -> dict:
+    from .config import dump_yaml, to_dict
+    from .gaussians import save_ply
+    from .refiner import Interrupted, Refiner
+    from .scene import load_model, write_refined_model
+
+    t_start = time.perf_counter()
+    check_out(out, [("model folder", Path(model)), ("images folder", Path(images))])
+    scene, cfg = _load_scene(model, images, cfg)
     refiner = None
     armed, deferred = [False], []
 
@@ -339,10 +408,10 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
                                  live=rerun_live, reference=ref_rec)
         try:
             refiner = Refiner(scene, cfg, progress=update, on_step=logger.on_step if logger else None,
-                              on_phase=phase)
+                              on_phase=phase, world=world)
             ckpt, cfg_dict = checkpoint_path(out), to_dict(cfg)
             if resume:
-                refiner.load_state_dict(_load_checkpoint(ckpt, cfg_dict))
+                refiner.load_state_dict(world.broadcast(_load_checkpoint(ckpt, cfg_dict)))
                 if bar is not None:
                     bar.update(refiner.step)
             result = refiner.run(checkpoint=lambda r: _save_checkpoint(ckpt, r, cfg_dict))
@@ -391,6 +460,7 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
         import resource
 
         report["environment"] = describe(cfg.optim.threads or os.cpu_count())
+        report["workers"] = world.size
         # ru_maxrss: kilobytes on Linux, bytes on macOS
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         report["peak_memory_mb"] = rss / (1 << 20 if sys.platform == "darwin" else 1 << 10)

@@ -26,6 +26,7 @@ from .app import (
     checkpoint_path,
     demo_scene,
     is_user_error,
+    launch_workers,
     received_signals,
     run_refine,
     write_json,
@@ -49,7 +50,10 @@ def _refine_parser() -> argparse.ArgumentParser:
                    help="override one config value, e.g. --set optim.steps=500 (repeatable)")
     p.add_argument("--demo", action="store_true", help="run on the embedded demo scene")
     p.add_argument("--seed", type=int, help="random seed (optim.seed)")
-    p.add_argument("--threads", type=int, help="kernel threads (optim.threads; 0 = all cores)")
+    p.add_argument("--threads", type=int, help="kernel threads (optim.threads; 0 = all cores), per worker")
+    p.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="data-parallel processes on this machine (torchrun's launcher; each renders its "
+                        "own images, rank 0 writes); for several machines run torchrun yourself")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--no-rerun", action="store_true", help="do not write out/refine.rrd")
     p.add_argument("--rerun", nargs="+", metavar=("MODE", "ADDR"),
@@ -98,6 +102,10 @@ def main_refine(argv: Sequence[str]) -> int:
     p = _refine_parser()
     a = p.parse_args(argv)
     debug = a.debug
+    if a.workers < 1:
+        p.error(f"--workers must be >= 1, got {a.workers}")
+    if a.workers > 1 and "WORLD_SIZE" not in os.environ:
+        return launch_workers(a.workers, ["refine", *argv])
     try:
         overrides = list(a.overrides)
         reference, base = None, None
@@ -128,6 +136,8 @@ def main_refine(argv: Sequence[str]) -> int:
             print(f"refine-cameras: {e}; checkpoint {checkpoint_path(out)} written, no output; "
                   "run the same command with --resume to continue", file=sys.stderr)
             return _signal_status()
+        if not report:  # a data-parallel worker: rank 0 writes and reports
+            return 0
         if not a.quiet:
             _print_comparison(report)
             print(f"wrote {out}/ (sparse/0, splats.ply, report.json, config.yaml) in "

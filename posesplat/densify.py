@@ -8,6 +8,8 @@ Every strategy has the same hooks, which the refiner calls and never type-checks
 - ``densify(splats, optimizer, step, scene_scale)``: the structural change, every
   ``splats.densify_every`` steps in the densification window;
 - ``restart(n)``: the splats were seeded afresh with n Gaussians;
+- ``synchronize(world)``: before ``densify`` in a data-parallel run, the statistics of every
+  rank's views combined, so that every rank makes the same edit;
 - ``state_dict()`` / ``load_state_dict(state)``: what a checkpoint keeps (plain tensors, or None).
 
 :func:`make_strategy` builds the one a config names (``splats.strategy``: 3dgs, mcmc or none).
@@ -40,6 +42,9 @@ class Strategy:
         return None
 
     def restart(self, n: int) -> None:
+        pass
+
+    def synchronize(self, world) -> None:
         pass
 
     def state_dict(self) -> Optional[dict]:
@@ -254,6 +259,15 @@ class Densifier(Strategy):
 
     def restart(self, n: int) -> None:
         self.reset_stats(n)
+
+    def synchronize(self, world) -> None:
+        if world.size > 1 and self.grad_accum is not None:
+            world.sum_(self.grad_accum)
+            world.sum_(self.count)
+            world.max_(self.max_radii)
+            size = torch.tensor(list(self.image_size or (0, 0)), dtype=torch.int64)
+            w, h = world.max_(size).tolist()
+            self.image_size = (w, h) if w else None
 
     def state_dict(self) -> Optional[dict]:
         if self.grad_accum is None:

@@ -23,6 +23,7 @@ from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
 from .config import Config
 from .gauge import camera_similarity
 from .densify import make_strategy
+from .distributed import SINGLE, World
 from .gaussians import Splats, active_sh_degree
 from .lm import block_levenberg_marquardt, levenberg_marquardt
 from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale,
@@ -120,8 +121,10 @@ class Refiner:
     """
 
     def __init__(self, scene: Scene, cfg: Config, *, on_step: Optional[Callable] = None,
-                 progress: Optional[Callable] = None, on_phase: Optional[Callable] = None):
+                 progress: Optional[Callable] = None, on_phase: Optional[Callable] = None,
+                 world: Optional[World] = None):
         self.scene, self.cfg = scene, cfg
+        self.world = world or SINGLE  # data-parallel ranks (posesplat.distributed); one by default
         self.on_step, self.progress, self.on_phase = on_step, progress, on_phase
         self.gen = torch.Generator().manual_seed(cfg.optim.seed)
         torch.manual_seed(cfg.optim.seed)
@@ -390,6 +393,11 @@ class Refiner:
         # max |g| is finite exactly when every element is (amax propagates NaN): 2 passes, not 5
         return all(p.grad is None or p.grad.numel() == 0 or bool(torch.isfinite(p.grad.abs().amax())) for p in params)
 
+    def _trained_parameters(self) -> list[torch.Tensor]:
+        """Every tensor a step may change, in a fixed order (the ranks average their gradients in it)."""
+        ps = [*self.splats.parameters(), self.background, *self.cams.parameters()]
+        return ps + ([self.exposure] if self.exposure is not None else [])
+
     def _zero_grad(self) -> None:
         self.opt.zero_grad(set_to_none=True)
         if self.cam_opt is not None:
@@ -414,6 +422,7 @@ class Refiner:
             loss = loss + extra
         self._zero_grad()
         loss.backward()
+        self.world.mean_grads(self._trained_parameters())
         info = {"step": step, "image": index, "loss": float(loss.detach()), "factor": factor, "sh_degree": degree}
         if not (math.isfinite(info["loss"]) and self._finite_grads()):
             self._reject(step, index, "non-finite loss or gradient")
@@ -664,6 +673,7 @@ class Refiner:
             return
         if (step - s.densify_from) % s.densify_every or step == s.densify_from:
             return
+        self.densifier.synchronize(self.world)
         self.densifier.densify(self.splats, self.opt, step, self.scene_scale)
 
     @torch.no_grad()
@@ -700,10 +710,15 @@ class Refiner:
                 self.restart_splats()
             if self._polish_due(step):
                 self.polish_cameras(step)
-            if not self.order:
-                self.order = torch.randperm(n, generator=self.gen).tolist()
-            info = self.train_step(step, self.order.pop())
+            picks = []
+            for _ in range(self.world.size):  # one image per rank, the same draws on every rank
+                if not self.order:
+                    self.order = torch.randperm(n, generator=self.gen).tolist()
+                picks.append(self.order.pop())
+            info = self.train_step(step, picks[self.world.rank])
             self.step = step + 1
+            if self.world.size > 1:
+                self._stop = self.world.any(self._stop)  # every rank stops at the same step
             self.elapsed = time.perf_counter() - t0
             info["elapsed_s"] = self.elapsed
             if self.on_step is not None:
@@ -714,6 +729,10 @@ class Refiner:
                 checkpoint(self)
             if self._stop:
                 raise Interrupted(f"stopped at step {self.step} of {cfg.optim.steps}")
+        if self.world.size > 1:  # the ranks took the same steps: a difference here is a bug
+            state = torch.cat([p.detach().double().reshape(-1) for p in self._trained_parameters()])
+            if not self.world.same_everywhere(state):
+                raise RuntimeError("the data-parallel workers' states differ after the steps")
         # a stop from here on checkpoints the end of the steps (the phases below change the state;
         # --resume does them again from there)
         self._end_state = copy.deepcopy(self.state_dict()) if checkpoint is not None else None
