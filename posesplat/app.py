@@ -318,7 +318,9 @@ def launch_workers(n: int, argv: Sequence[str]) -> int:
     from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
     from torch.distributed.launcher.api import LaunchConfig, elastic_launch
 
-    logging.getLogger("torch.distributed.elastic").setLevel(logging.CRITICAL)  # its reports: one line below
+    for name in list(logging.root.manager.loggerDict):  # the agent's notices and reports: one line below
+        if name.startswith("torch.distributed.elastic"):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
     config = LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=int(n), run_id=f"posesplat-{uuid.uuid4().hex[:8]}",
                           rdzv_backend="c10d", rdzv_endpoint="localhost:0", max_restarts=0, monitor_interval=0.2,
                           start_method="spawn")
@@ -353,12 +355,25 @@ def _run_worker(model: Path, images: Path, cfg, world, resume: bool) -> dict:
     """A rank other than 0: the same refinement, nothing written (rank 0 checkpoints and writes)."""
     from .refiner import Refiner
 
-    scene, cfg = _load_scene(model, images, cfg)
-    refiner = Refiner(scene, cfg, world=world)
-    state = world.broadcast(None) if resume else None
-    if state is not None:
-        refiner.load_state_dict(state)
-    refiner.run()
+    refiner = None
+
+    def on_signal(signum, _frame):  # as rank 0's: the stop is agreed on at the next step
+        received_signals.append(signum)
+        if refiner is None:
+            raise KeyboardInterrupt
+        refiner.request_stop()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        scene, cfg = _load_scene(model, images, cfg)
+        refiner = Refiner(scene, cfg, world=world)
+        state = world.broadcast(None) if resume else None
+        if state is not None:
+            refiner.load_state_dict(state)
+        refiner.run(checkpoint=lambda r: r.state_dict())  # its share of rank 0's checkpoints
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return {}
 
 

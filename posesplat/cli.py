@@ -133,8 +133,9 @@ def main_refine(argv: Sequence[str]) -> int:
             report = run_refine(model, images, out, cfg, quiet=a.quiet, rerun=not a.no_rerun,
                                 rerun_live=a.rerun, reference=reference, resume=a.resume)
         except Interrupted as e:
-            print(f"refine-cameras: {e}; checkpoint {checkpoint_path(out)} written, no output; "
-                  "run the same command with --resume to continue", file=sys.stderr)
+            if os.environ.get("RANK", "0") == "0":  # rank 0 wrote the checkpoint and says so
+                print(f"refine-cameras: {e}; checkpoint {checkpoint_path(out)} written, no output; "
+                      "run the same command with --resume to continue", file=sys.stderr)
             return _signal_status()
         if not report:  # a data-parallel worker: rank 0 writes and reports
             return 0
@@ -144,7 +145,8 @@ def main_refine(argv: Sequence[str]) -> int:
                   f"{report['time_s']['total']:.0f} s")
         return 0
     except KeyboardInterrupt:
-        print("refine-cameras: interrupted; no output was written", file=sys.stderr)
+        if os.environ.get("RANK", "0") == "0":
+            print("refine-cameras: interrupted; no output was written", file=sys.stderr)
         return _signal_status()
     except Exception as e:  # worded errors exit 2; anything else is a bug: show it
         if debug or not is_user_error(e):

@@ -121,6 +121,16 @@ class World:
         self._call(dist.broadcast_object_list, box, src=0)
         return box[0]
 
+    def gather(self, obj: Any) -> list:
+        """Every rank's ``obj``, by rank, on every rank (pickled)."""
+        if self.size <= 1:
+            return [obj]
+        import torch.distributed as dist
+
+        out: list = [None] * self.size
+        self._call(dist.all_gather_object, out, obj)
+        return out
+
     def same_everywhere(self, t: torch.Tensor) -> bool:
         """Whether ``t`` (any numeric tensor) holds the same bytes on every rank."""
         if self.size <= 1:

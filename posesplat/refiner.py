@@ -24,6 +24,7 @@ from .config import Config
 from .gauge import camera_similarity
 from .densify import make_strategy
 from .distributed import SINGLE, World
+from .errors import InputError
 from .gaussians import Splats, active_sh_degree
 from .lm import block_levenberg_marquardt, levenberg_marquardt
 from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale,
@@ -892,7 +893,9 @@ class Refiner:
             "cam_opt": self.cam_opt.state_dict() if self.cam_opt is not None else None,
             "exposure": self.exposure.detach().clone() if self.exposure is not None else None,
             "exp_opt": self.exp_opt.state_dict() if self.exposure is not None else None,
-            "densifier": self.densifier.state_dict(),
+            # each rank's own statistics since the last densification (summed only then)
+            "densifier": (self.densifier.state_dict() if self.world.size == 1
+                          else {"ranks": self.world.gather(self.densifier.state_dict())}),
             "gen": self.gen.get_state(),
             "skipped": self.skipped, "warmup_eval": self.warmup_eval, "polish_s": self.polish_s,
             "lm_s": self.lm_s,
@@ -916,7 +919,11 @@ class Refiner:
             with torch.no_grad():
                 self.exposure.copy_(st["exposure"])
             self.exp_opt.load_state_dict(st["exp_opt"])
-        self.densifier.load_state_dict(st["densifier"])
+        dens = st["densifier"]
+        ranks = len(dens["ranks"]) if isinstance(dens, dict) and "ranks" in dens else 1
+        if ranks != self.world.size:
+            raise InputError(f"the checkpoint was written by {ranks} worker(s); resume with --workers {ranks}")
+        self.densifier.load_state_dict(dens["ranks"][self.world.rank] if ranks > 1 else dens)
         self.gen.set_state(st["gen"])
         self.step, self.elapsed, self.order = int(st["step"]), float(st["elapsed"]), list(st["order"])
         self.skipped, self.warmup_eval = list(st["skipped"]), st["warmup_eval"]

@@ -144,3 +144,38 @@ def test_a_lost_peer_under_torchrun_ends_the_survivor_with_one_line(tmp_path):
     assert took < 60, took
     assert len(lines) == 1 and lines[0].startswith("refine-cameras: error: worker 0 of 2: another worker stopped"), err
     assert not out.exists() and not list(tmp_path.glob(".out.*.partial"))
+
+
+def test_an_interrupted_two_worker_run_resumes_to_the_same_bytes(tmp_path):
+    """SIGINT to the launcher's process group (Ctrl-C): every rank stops at the same step, rank 0
+    writes the checkpoint (each rank's densification statistics in it); --resume with the same
+    workers ends where an uninterrupted run ends, byte for byte; with another count it refuses."""
+    opts = ["--threads", "1", "--no-rerun", "--quiet", *SHORT, "--set", "run.checkpoint_every=50"]
+    out = tmp_path / "out"
+    proc = subprocess.Popen(_cli("--demo", "--out", str(out), "--workers", "2", *opts), env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    ckpt = tmp_path / "out.checkpoint.pt"
+    try:
+        t0 = time.monotonic()
+        while not ckpt.exists():  # step 50's checkpoint: the steps are running
+            assert proc.poll() is None and time.monotonic() - t0 < 600, proc.communicate()[1][-2000:]
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    assert "checkpoint" in err and "--resume" in err, err
+    assert ckpt.is_file() and not out.exists()
+    wrong = subprocess.run(_cli("--demo", "--out", str(out), "--resume", *opts), env=_env(),
+                           capture_output=True, text=True, timeout=600)
+    assert wrong.returncode == 2 and "resume with --workers 2" in wrong.stderr, wrong.stderr[-2000:]
+    assert ckpt.is_file(), "a refused resume removed the checkpoint"
+    done = subprocess.run(_cli("--demo", "--out", str(out), "--resume", "--workers", "2", *opts), env=_env(),
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-2000:]
+    full = tmp_path / "full"
+    _run(full, "--workers", "2", "--set", "run.checkpoint_every=50")
+    for name in ("sparse/0/images.bin", "sparse/0/cameras.bin", "splats.ply"):
+        assert (out / name).read_bytes() == (full / name).read_bytes(), name
