@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime
 import os
+import time
 from typing import Any, Iterable
 
 import torch
@@ -31,6 +32,7 @@ class World:
 
     def __init__(self, rank: int = 0, size: int = 1):
         self.rank, self.size = int(rank), int(size)
+        self.comm_s = 0.0  # seconds spent in collectives (waiting for the slowest rank included)
 
     @property
     def main(self) -> bool:
@@ -62,11 +64,14 @@ class World:
 
     # --- collectives (no-ops for one process) ----------------------------------------------
     def _call(self, fn, *args, **kwargs):
+        t0 = time.perf_counter()
         try:
             return fn(*args, **kwargs)
         except RuntimeError as e:  # gloo: a peer closed its connection, or the timeout passed
             raise WorkerLost(f"worker {self.rank} of {self.size}: another worker stopped "
                              f"({_first_line(e)})") from None
+        finally:
+            self.comm_s += time.perf_counter() - t0
 
     def mean_grads(self, params: Iterable[torch.Tensor]) -> None:
         """Average the ``.grad`` of ``params`` over the ranks, in place, in the order given (one

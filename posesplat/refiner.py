@@ -997,7 +997,8 @@ class Refiner:
             "gaussians": len(self.splats),
             "conditioning_px_per_unit": self.hints,
             "time_s": {"initial_ba": self.initial_ba_s, "train": train_s, "camera_polish": self.polish_s, "camera_lm": self.lm_s,
-                       "final_ba": self.ba_s, "final_ba_splats": self.ba_splats_s},
+                       "final_ba": self.ba_s, "final_ba_splats": self.ba_splats_s,
+                       "communication": self.world.comm_s},  # in the data-parallel collectives
             # the final pose Levenberg-Marquardt (cameras.lm_iterations): mean Huber loss of the
             # photometric residual over the images it moved, before and after (null: it did not run)
             "pose_lm": {"iterations": self.cfg.cameras.lm_iterations, "images": len(self.lm_costs),

@@ -15,9 +15,10 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# a demo-sized job whose cameras move: 200 steps, the cameras free from step 40
+# a demo-sized job whose cameras move: 200 steps, the cameras free from step 40, a checkpoint
+# every 50 (which changes nothing in the outputs)
 SHORT = ["--set", "optim.steps=200", "--set", "cameras.warmup=40", "--set", "splats.densify_from=50",
-         "--set", "splats.densify_every=50"]
+         "--set", "splats.densify_every=50", "--set", "run.checkpoint_every=50"]
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="uses /proc to find the workers")
 
@@ -45,13 +46,22 @@ def _medians(report: dict) -> dict:
     return {k: after[k]["median"] for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px")}
 
 
-def test_two_workers_rerun_byte_for_byte_and_agree_with_one(tmp_path):
-    a = _run(tmp_path / "a", "--workers", "2")
+@pytest.fixture(scope="module")
+def two_workers(tmp_path_factory) -> Path:
+    """A finished two-worker run of the short job (read only)."""
+    out = tmp_path_factory.mktemp("dp") / "a"
+    _run(out, "--workers", "2")
+    return out
+
+
+def test_two_workers_rerun_byte_for_byte_and_agree_with_one(tmp_path, two_workers):
+    a = json.loads((two_workers / "report.json").read_text())
     b = _run(tmp_path / "b", "--workers", "2")
     one = _run(tmp_path / "one")
+    assert b["workers"] == 2
     assert a["workers"] == 2 and one["workers"] == 1
     for name in ("sparse/0/cameras.bin", "sparse/0/images.bin", "sparse/0/points3D.bin", "splats.ply"):
-        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+        assert (two_workers / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
     # every step of two workers sees two images: not the same run as one worker's, but as good
     # (docs/distributed.md: the spread between world sizes, measured)
     before = {k: a["against_reference"]["before"][k]["median"] for k in ("rotation_deg", "translation_rel")}
@@ -146,11 +156,11 @@ def test_a_lost_peer_under_torchrun_ends_the_survivor_with_one_line(tmp_path):
     assert not out.exists() and not list(tmp_path.glob(".out.*.partial"))
 
 
-def test_an_interrupted_two_worker_run_resumes_to_the_same_bytes(tmp_path):
+def test_an_interrupted_two_worker_run_resumes_to_the_same_bytes(tmp_path, two_workers):
     """SIGINT to the launcher's process group (Ctrl-C): every rank stops at the same step, rank 0
     writes the checkpoint (each rank's densification statistics in it); --resume with the same
     workers ends where an uninterrupted run ends, byte for byte; with another count it refuses."""
-    opts = ["--threads", "1", "--no-rerun", "--quiet", *SHORT, "--set", "run.checkpoint_every=50"]
+    opts = ["--threads", "1", "--no-rerun", "--quiet", *SHORT]
     out = tmp_path / "out"
     proc = subprocess.Popen(_cli("--demo", "--out", str(out), "--workers", "2", *opts), env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -175,7 +185,5 @@ def test_an_interrupted_two_worker_run_resumes_to_the_same_bytes(tmp_path):
     done = subprocess.run(_cli("--demo", "--out", str(out), "--resume", "--workers", "2", *opts), env=_env(),
                           capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-2000:]
-    full = tmp_path / "full"
-    _run(full, "--workers", "2", "--set", "run.checkpoint_every=50")
     for name in ("sparse/0/images.bin", "sparse/0/cameras.bin", "splats.ply"):
-        assert (out / name).read_bytes() == (full / name).read_bytes(), name
+        assert (out / name).read_bytes() == (two_workers / name).read_bytes(), name
