@@ -13,13 +13,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .geometry import camera_centres
 from .metrics import Sim3, umeyama
 
 __all__ = ["camera_similarity"]
-
-
-def _centres(V: torch.Tensor) -> torch.Tensor:
-    return -(V[:, :3, :3].transpose(1, 2) @ V[:, :3, 3:])[..., 0]
 
 
 def _axis_points(V: np.ndarray, length: float) -> np.ndarray:
@@ -36,7 +33,7 @@ def _baseline(c: np.ndarray) -> float:
 def camera_similarity(V_src: torch.Tensor, V_tgt: torch.Tensor) -> Sim3:
     """The similarity ``x' = s R x + t`` of the world that best maps the cameras ``V_src`` [N,4,4]
     (world-to-camera) onto ``V_tgt`` [N,4,4] (see the module docstring)."""
-    c_src, c_tgt = _centres(V_src).numpy(), _centres(V_tgt).numpy()
+    c_src, c_tgt = camera_centres(V_src).numpy(), camera_centres(V_tgt).numpy()
     if len(c_src) >= 3:
         try:
             return umeyama(c_src, c_tgt)

@@ -51,6 +51,7 @@ import torch
 from torch import nn
 
 from .conventions import SH_C0
+from .geometry import quat_to_rotmat  # noqa: F401  (re-exported: posesplat.gaussians.quat_to_rotmat)
 
 __all__ = [
     "PARAM_NAMES",
@@ -96,17 +97,6 @@ def sh0_to_rgb(sh0: torch.Tensor) -> torch.Tensor:
 
 def _logit(p: float) -> float:
     return math.log(p / (1.0 - p))
-
-
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """[N,4] quaternions (w, x, y, z), any norm -> [N,3,3] rotation matrices."""
-    q = quats / quats.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], -1).reshape(*q.shape[:-1], 3, 3)
 
 
 def _degree_of(k: int) -> int:

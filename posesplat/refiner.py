@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
 from .config import Config
 from .gauge import camera_similarity
+from .geometry import apply_sim3, camera_centres, quat_mul, rotmat_to_quat
 from .densify import make_strategy
 from .distributed import SINGLE, World
 from .errors import InputError
@@ -72,31 +73,6 @@ def _pyramid_level(factor: int) -> Optional[int]:
     return level if 2 ** level == factor else None
 
 
-def _centres(V: torch.Tensor) -> torch.Tensor:
-    return -(V[:, :3, :3].transpose(1, 2) @ V[:, :3, 3:])[..., 0]
-
-
-def _apply_sim3(V: torch.Tensor, s: float, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """World-to-camera matrices after the world moved by x' = s R x + t (camera units scale by s)."""
-    out = V.clone()
-    out[:, :3, :3] = V[:, :3, :3] @ R.T
-    out[:, :3, 3] = -(out[:, :3, :3] @ t) + s * V[:, :3, 3]
-    return out
-
-
-def _quat_of(R: torch.Tensor) -> torch.Tensor:
-    """(w, x, y, z) of a rotation matrix (for rotations far from 180 degrees)."""
-    w = torch.sqrt(torch.clamp(1 + R[0, 0] + R[1, 1] + R[2, 2], min=1e-12)) / 2
-    return torch.stack([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
-
-
-def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
-
-
 @torch.no_grad()
 def _transform_splats(splats: Splats, s: float, R: torch.Tensor, t: torch.Tensor) -> None:
     """Move the splats with the world, x' = s R x + t. The gauge is a tiny motion, so the SH
@@ -105,7 +81,7 @@ def _transform_splats(splats: Splats, s: float, R: torch.Tensor, t: torch.Tensor
     Rf, tf = R.to(dt), t.to(dt)
     splats.means.copy_(s * splats.means @ Rf.T + tf)
     splats.log_scales.add_(math.log(s))
-    splats.quats.copy_(_quat_mul(_quat_of(R).to(dt).expand_as(splats.quats), splats.quats))
+    splats.quats.copy_(quat_mul(rotmat_to_quat(R).to(dt).expand_as(splats.quats), splats.quats))
 
 
 def _finite_mean(values) -> Optional[float]:
@@ -163,7 +139,7 @@ class Refiner:
         V0 = scene.viewmats()
         self.probe = xyz[:: max(1, len(xyz) // 2000)].double()  # points that tell front from behind
         self.front0 = self._front_share(V0)
-        c0 = _centres(V0)
+        c0 = camera_centres(V0)
         # 3DGS's spatial scale: 1.1 x the largest distance of a camera centre to their centroid
         self.scene_scale = float(torch.linalg.norm(c0 - c0.mean(0), dim=1).max()) * 1.1 or 1.0
         self.scene_size = scene_scale(c0.numpy()) or 1.0  # median distance: the unit of errors
@@ -814,7 +790,7 @@ class Refiner:
             return
         if not fixed_images:  # else those images hold the frame already
             sim = camera_similarity(V, V0)  # umeyama on the centres (2 images: their axes too)
-            V = _apply_sim3(V, float(sim.scale), torch.as_tensor(sim.rotation), torch.as_tensor(sim.translation))
+            V = apply_sim3(V, float(sim.scale), torch.as_tensor(sim.rotation), torch.as_tensor(sim.translation))
         K0 = cams.camera_intrinsics()
         if poses:
             cams.set_viewmats(V)
@@ -948,7 +924,7 @@ class Refiner:
         # remove the similarity gauge: align the refined centres onto the input's
         sim = camera_similarity(V1, V_in)  # umeyama on the centres (2 images: their axes too)
         s, R, t = float(sim.scale), torch.as_tensor(sim.rotation), torch.as_tensor(sim.translation)
-        V = _apply_sim3(V1, s, R, t)
+        V = apply_sim3(V1, s, R, t)
         _transform_splats(self.splats, s, R, t)
         K0 = torch.tensor([pinhole_intrinsics(scene.input_reconstruction.camera(cid)) for cid in sorted(scene.cameras)],
                           dtype=torch.float64)  # the input's, before any adjustment
@@ -957,7 +933,7 @@ class Refiner:
         intrinsics = {cid: tuple(float(v) for v in K1[k]) for k, cid in enumerate(sorted(scene.cameras))}
         D = V @ torch.linalg.inv(V_in)
         rot = rotation_angle_deg(D[:, :3, :3])
-        shift = torch.linalg.norm(_centres(V) - _centres(V_in), dim=1)
+        shift = torch.linalg.norm(camera_centres(V) - camera_centres(V_in), dim=1)
         images = [{"image_id": im.image_id, "name": im.name, "rotation_deg": float(rot[k]),
                    "translation": float(shift[k]), "translation_rel": float(shift[k]) / self.scene_size,
                    "psnr_before": self.warmup_eval["per_image_psnr"][k], "psnr_after": final["per_image_psnr"][k]}

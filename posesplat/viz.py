@@ -59,6 +59,8 @@ import rerun as rr
 import torch
 import torch.nn.functional as F
 
+from .geometry import camera_centres
+
 __all__ = ["RerunLogger", "main_view", "notebook_show", "recording_path"]
 
 INITIAL_COLOR = (150, 150, 150)
@@ -66,10 +68,6 @@ REFINED_COLOR = (255, 130, 0)
 REFERENCE_COLOR = (40, 200, 90)
 _DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"  # Rerun's default gRPC address
 ERROR_MAX = 0.25  # the heat map saturates at this absolute error (images in [0, 1])
-
-
-def _centres(V: torch.Tensor) -> torch.Tensor:
-    return -(V[:, :3, :3].transpose(1, 2) @ V[:, :3, 3:])[..., 0]
 
 
 def _heat_lut() -> np.ndarray:
@@ -152,7 +150,7 @@ class RerunLogger:
             self.memory = self.rec.memory_recording()
 
         V0 = scene.viewmats()
-        c0 = _centres(V0).numpy()
+        c0 = camera_centres(V0).numpy()
         spread = np.linalg.norm(c0 - c0.mean(0), axis=1) if len(c0) else np.zeros(1)
         self.scene_size = float(np.median(spread)) or 1.0
         self.plane = 0.15 * self.scene_size  # frustum depth drawn in the 3D view
@@ -226,7 +224,7 @@ class RerunLogger:
         Tr = {im.index: image_pose(ref, by_name[im.name]) for im in shared}
         if len(shared) >= 3:
             cr = np.array([-T[:3, :3].T @ T[:3, 3] for T in Tr.values()])
-            ci = _centres(torch.as_tensor(V0[[im.index for im in shared]])).numpy()
+            ci = camera_centres(torch.as_tensor(V0[[im.index for im in shared]])).numpy()
             sim = align_sim3(cr, ci)  # x_input = s R x_ref + t
             s, Rs, ts = float(sim.scale), sim.rotation, sim.translation
         else:
@@ -285,7 +283,7 @@ class RerunLogger:
         from .cameras import rotation_angle_deg
 
         rot = rotation_angle_deg(D[:, :3, :3])
-        shift = torch.linalg.norm(_centres(V) - _centres(cams.viewmats0), dim=1).numpy()
+        shift = torch.linalg.norm(camera_centres(V) - camera_centres(cams.viewmats0), dim=1).numpy()
         self._log_corrections(rot, shift)
 
     def _log_cameras(self, V: np.ndarray, intrinsics: dict) -> None:
@@ -362,7 +360,7 @@ class RerunLogger:
                 V0 = self.scene.viewmats()
                 Vt = torch.as_tensor(V)
                 rot = list(rotation_angle_deg((Vt @ torch.linalg.inv(V0))[:, :3, :3]))
-                shift = torch.linalg.norm(_centres(Vt) - _centres(V0), dim=1).tolist()
+                shift = torch.linalg.norm(camera_centres(Vt) - camera_centres(V0), dim=1).tolist()
             self._log_corrections(rot, shift)
             rec.log("summary/rotation_deg", rr.BarChart(np.asarray(rot, dtype=np.float64), color=REFINED_COLOR))
             rec.log("summary/center_shift", rr.BarChart(np.asarray(shift, dtype=np.float64), color=REFINED_COLOR))

@@ -402,3 +402,19 @@ def test_set_viewmats_and_focal_are_the_parametrisation_inverted():
     # a fixed camera shows its input; set_focal leaves its parameter as it was
     torch.testing.assert_close(cams.camera_intrinsics().detach()[0], K0[0], rtol=0, atol=0)
     torch.testing.assert_close(cams.camera_intrinsics().detach()[1], before[1], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("angle", [0.0, 0.3, 1.5, 3.0, 3.14159, 3.14159265358979])
+def test_rotmat_to_quat_inverts_quat_to_rotmat_at_every_angle(angle):
+    """Shepperd's method: 180 degrees included (the old gauge conversion divided by w ~ 0 there)."""
+    from posesplat.geometry import quat_to_rotmat, rotmat_to_quat
+
+    g = torch.Generator().manual_seed(int(angle * 1000))
+    for _ in range(20):
+        axis = torch.randn(3, generator=g, dtype=torch.float64)
+        axis /= axis.norm()
+        q = torch.cat([torch.tensor([math.cos(angle / 2)], dtype=torch.float64), math.sin(angle / 2) * axis])
+        R = quat_to_rotmat(q[None])[0]
+        got = rotmat_to_quat(R)
+        assert torch.allclose(quat_to_rotmat(got[None])[0], R, atol=1e-10), (angle, q, got)
+        assert abs(float(got.norm()) - 1) < 1e-12 and float(got[0]) >= 0
