@@ -1,15 +1,15 @@
 #!/usr/bin/env python3
 """Data-parallel refinement on one machine: 1, 2 and 4 workers (1 thread each); prints JSON.
 
-Each run is ``refine-cameras --demo --workers N --threads 1`` with the demo's config and
-``optim.steps`` = STEPS / N, so that every run sees the same number of images (each step of N
-workers renders N images). Per run: wall time, train time per step, communication time per step
+Each run is ``refine-cameras --demo --workers N --threads 1`` with the demo's config, its steps
+and schedule unchanged (the warm-up, densification and pyramid are counted in steps), so a run of
+N workers sees N times the images in as many steps. Per run: wall time, train time per step, communication time per step
 (rank 0's seconds in the collectives, waiting for the slowest rank included), peak memory of
 rank 0, and the cameras against the demo's exact reference (medians). ``environment`` and a
 matmul calibration say which machine; with more workers than cores the figures are the cores'
 sharing, not the method's.
 
-usage: python benchmarks/distributed.py [--workers 1 2 4] [--steps 900] [--json out.json]
+usage: python benchmarks/distributed.py [--workers 1 2 4] [--json out.json]
 """
 
 from __future__ import annotations
@@ -39,11 +39,10 @@ def _calibration_gflops() -> float:
     return 10 * 2 * 1024 ** 3 / (time.perf_counter() - t0) / 1e9
 
 
-def run(workers: int, steps: int, folder: Path) -> dict:
+def run(workers: int, folder: Path) -> dict:
     out = folder / f"w{workers}"
-    n = max(1, steps // workers)
     cmd = [sys.executable, "-m", "posesplat.cli", "--demo", "--out", str(out), "--workers", str(workers),
-           "--threads", "1", "--no-rerun", "--quiet", "--set", f"optim.steps={n}"]
+           "--threads", "1", "--no-rerun", "--quiet"]
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     t0 = time.perf_counter()
     p = subprocess.run(cmd, env=env, capture_output=True, text=True)
@@ -51,6 +50,7 @@ def run(workers: int, steps: int, folder: Path) -> dict:
     if p.returncode != 0:
         raise SystemExit(f"workers={workers}: exit {p.returncode}: {p.stderr[-1000:]}")
     r = json.loads((out / "report.json").read_text())
+    n = int(r["iterations"])  # the steps run
     after = r["against_reference"]["after"]
     t = r["time_s"]
     return {"workers": workers, "steps": n, "images_seen": n * workers, "wall_s": wall,
@@ -63,14 +63,13 @@ def run(workers: int, steps: int, folder: Path) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
-    ap.add_argument("--steps", type=int, default=900, help="images seen per run (the demo's steps at 1 worker)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
     from posesplat.environment import describe
 
     with tempfile.TemporaryDirectory(prefix="posesplat-dist-") as d:
-        runs = [run(w, a.steps, Path(d)) for w in a.workers]
-    doc = {"benchmark": "distributed", "scene": "demo", "images_seen": a.steps, "runs": runs,
+        runs = [run(w, Path(d)) for w in a.workers]
+    doc = {"benchmark": "distributed", "scene": "demo", "runs": runs,
            "calibration_gflops_1thread": _calibration_gflops(), "environment": describe(1),
            "cores": os.cpu_count()}
     text = json.dumps(doc, indent=2)
