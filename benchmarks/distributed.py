@@ -65,17 +65,14 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
-    from posesplat.environment import describe
+    from posesplat.environment import describe, print_results
 
     with tempfile.TemporaryDirectory(prefix="posesplat-dist-") as d:
         runs = [run(w, Path(d)) for w in a.workers]
     doc = {"benchmark": "distributed", "scene": "demo", "runs": runs,
            "calibration_gflops_1thread": _calibration_gflops(), "environment": describe(1),
            "cores": os.cpu_count()}
-    text = json.dumps(doc, indent=2)
-    print(text)
-    if a.json:
-        a.json.write_text(text + "\n")
+    print_results(doc, a.json)
     return 0
 
 

@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     import torch
 
     from posesplat.config import apply_overrides, load_config
-    from posesplat.environment import describe
+    from posesplat.environment import describe, print_results
     from posesplat.refiner import Refiner
     from posesplat.scene import Scene, write_refined_model
     from sfm_truth import _scores
@@ -92,10 +92,7 @@ def main(argv=None) -> int:
     except Done:
         pass
     doc["environment"] = describe(a.threads)
-    text = json.dumps(doc, indent=2)
-    print(text)
-    if a.json:
-        a.json.write_text(text + "\n")
+    print_results(doc, a.json)
     return 0
 
 

@@ -29,7 +29,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from posesplat.environment import describe  # noqa: E402
+from posesplat.environment import describe, print_results  # noqa: E402
 from posesplat.render import render  # noqa: E402
 from posesplat.ssim import ssim_map  # noqa: E402
 from posesplat.truth import garden_scene, tiny_scene, write_photos  # noqa: E402
@@ -108,10 +108,7 @@ def main(argv=None) -> int:
     doc = {"benchmark": "photometric_bias", "scene": a.scene, "views": [int(v) for v in views],
            "true_camera": list(scene.K), "results": rows, "environment": describe(a.threads),
            "total_s": time.perf_counter() - t0}
-    text = json.dumps(doc, indent=2)
-    print(text)
-    if a.json:
-        a.json.write_text(text + "\n")
+    print_results(doc, a.json)
     return 0
 
 

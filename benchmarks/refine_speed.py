@@ -174,10 +174,9 @@ def main(argv=None) -> int:
             return run.returncode
         results.append(json.loads(run.stdout.strip().splitlines()[-1]))
     doc = {"benchmark": "refine_speed", "threads": a.threads, "sets": a.sets, "results": results}
-    text = json.dumps(doc, indent=2)
-    print(text)
-    if a.json:
-        a.json.write_text(text + "\n")
+    from posesplat.environment import print_results
+
+    print_results(doc, a.json)
     return 0
 
 

@@ -44,7 +44,7 @@ sys.path.insert(0, str(ROOT))  # the checkout this script lies in, not another i
 
 import pycolmap  # noqa: E402
 
-from posesplat.environment import describe  # noqa: E402
+from posesplat.environment import describe, print_results  # noqa: E402
 from posesplat.metrics import bundle_adjust, pose_errors  # noqa: E402
 from posesplat.truth import (fox_scene, garden_scene, run_sfm, tiny_scene, truth_model, truth_start_model,  # noqa: E402
                              write_photos)
@@ -208,10 +208,7 @@ def main(argv=None) -> int:
     doc = {"benchmark": "sfm_truth", "scene": a.scene, "views": len(scene.poses),
            "size": [scene.width, scene.height], "true_camera": list(scene.K), "sets": sets, "label": label,
            "results": results, "environment": describe(a.threads), "total_s": time.perf_counter() - t_start}
-    text = json.dumps(doc, indent=2)
-    print(text)
-    if a.json:
-        a.json.write_text(text + "\n")
+    print_results(doc, a.json)
     if a.md:
         a.md.write_text(markdown(doc) + "\n")
     return 0

@@ -29,3 +29,13 @@ def describe(threads: int | None = None) -> dict:
             "cores": os.cpu_count(), "torch": torch.__version__,
             "cpu_capability": torch.backends.cpu.get_cpu_capability(), "kernels_simd": str(_C.SIMD),
             "threads": threads}
+
+
+def print_results(doc: dict, path=None) -> None:
+    """A benchmark's result: JSON on stdout, and the same text in ``path`` (a pathlib.Path) if given."""
+    import json
+
+    text = json.dumps(doc, indent=2)
+    print(text)
+    if path:
+        path.write_text(text + "\n")
