@@ -512,11 +512,12 @@ class Refiner:
         """``cameras.lm_iterations`` Levenberg-Marquardt iterations on every free image's pose
         (:func:`posesplat.lm.levenberg_marquardt`), the splats, background, exposure and
         intrinsics held, at the working resolution. A pose the step would throw behind the scene
-        (as :meth:`_behind_the_scene` tells) is a rejected step."""
+        (as :meth:`_behind_the_scene` tells) is a rejected step. Data-parallel ranks take every
+        size-th image each (the images are independent here) and then exchange the poses."""
         t0 = time.perf_counter()
-        cams = self.cams
-        self.lm_costs = []
-        for index in range(len(self.scene)):
+        cams, world = self.cams, self.world
+        done: dict[int, tuple] = {}
+        for index in range(world.rank, len(self.scene), world.size):
             if not bool(cams.pose_free[index, 0]):
                 continue
             x0 = cams.pose_delta[index].detach().clone()
@@ -540,9 +541,15 @@ class Refiner:
             x, before, after = levenberg_marquardt(residual, x0, iterations=self.cfg.cameras.lm_iterations,
                                                    jacobian=jacobian if exact else None)
             cams.pose_delta[index] = x
-            self.lm_costs.append((before, after))
+            done[index] = (x, before, after)
             if self.on_phase is not None:
                 self.on_phase("poses (LM)", index + 1, len(self.scene))
+        if world.size > 1:
+            for part in world.gather(done):
+                done.update(part)
+            for index, (x, _, _) in done.items():
+                cams.pose_delta[index] = x
+        self.lm_costs = [done[i][1:] for i in sorted(done)]
         self.lm_s += time.perf_counter() - t0
 
     @torch.no_grad()
