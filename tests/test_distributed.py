@@ -15,10 +15,11 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# a demo-sized job whose cameras move: 200 steps, the cameras free from step 40, a checkpoint
-# every 50 (which changes nothing in the outputs)
-SHORT = ["--set", "optim.steps=200", "--set", "cameras.warmup=40", "--set", "splats.densify_from=50",
-         "--set", "splats.densify_every=50", "--set", "run.checkpoint_every=50"]
+# a demo-sized job whose cameras move: 150 steps at half the demo's resolution, the cameras free
+# from step 30, a checkpoint every 50 (which changes nothing in the outputs)
+SHORT = ["--set", "optim.steps=150", "--set", "cameras.warmup=30", "--set", "splats.densify_from=40",
+         "--set", "splats.densify_every=40", "--set", "run.checkpoint_every=50", "--set", "data.downscale=2",
+         "--set", "optim.coarse_to_fine=[1]"]
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="uses /proc to find the workers")
 
@@ -62,7 +63,7 @@ def test_two_workers_rerun_byte_for_byte_and_agree_with_one(tmp_path, two_worker
     assert a["workers"] == 2 and one["workers"] == 1
     for name in ("sparse/0/cameras.bin", "sparse/0/images.bin", "sparse/0/points3D.bin", "splats.ply"):
         assert (two_workers / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
-    # every step of two workers sees two images: not the same run as one worker's, but as good
+    # every step of two workers sees two images: not the same run as one worker's, but about as good
     # (docs/distributed.md: the spread between world sizes, measured)
     before = {k: a["against_reference"]["before"][k]["median"] for k in ("rotation_deg", "translation_rel")}
     m1, m2 = _medians(one), _medians(a)

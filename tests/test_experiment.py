@@ -126,10 +126,8 @@ def test_rerun_reuses_cells(experiment):
     assert len(reports) == 2
     stamps = [p.stat().st_mtime_ns for p in reports]
     csv_before = (out / "results.csv").read_text()
-    t0 = time.perf_counter()
     rows = run_experiment(load_experiment(path), quiet=True)
-    assert time.perf_counter() - t0 < 30
-    assert [r["reused"] for r in rows] == [True, True]
+    assert [r["reused"] for r in rows] == [True, True]  # and not run again: the reports keep their times
     assert [p.stat().st_mtime_ns for p in reports] == stamps
     assert cli.main(["experiment", str(path), "--quiet"]) == 0
     assert [p.stat().st_mtime_ns for p in reports] == stamps

@@ -1,15 +1,13 @@
-"""notebooks/walkthrough.ipynb runs end to end, headless, in under 3 minutes."""
+"""notebooks/walkthrough.ipynb runs end to end, headless (its time is the machine's: not asserted)."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import nbformat
 from nbclient import NotebookClient
 
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "walkthrough.ipynb"
-BUDGET_S = 180
 
 
 def _text(nb) -> str:
@@ -29,10 +27,7 @@ def test_walkthrough_runs(tmp_path, monkeypatch):
     assert nb.metadata.kernelspec.name == "python3"
     assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), "commit the notebook without outputs"
     client = NotebookClient(nb, timeout=150, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
-    t0 = time.perf_counter()
-    client.execute()  # raises CellExecutionError naming the cell if any cell fails
-    elapsed = time.perf_counter() - t0
-    assert elapsed < BUDGET_S, f"the walkthrough took {elapsed:.0f} s"
+    client.execute()  # raises CellExecutionError naming the cell if any cell fails (timeout: a hang)
     for cell in nb.cells:
         assert not any(o.get("output_type") == "error" for o in cell.get("outputs", []))
     text = _text(nb)

@@ -163,10 +163,12 @@ def test_images_are_downsampled_and_heat_mapped(tmp_path):
     assert _steps(rec[ims[2]]) == [0, 2] and _steps(rec[ims[0]]) == [0, 2]
 
 
-def test_logging_overhead(run):
+def test_logging_time_is_reported(run):
+    """The logger's own time is in the report (its share of a run is a benchmark's figure:
+    benchmarks/refine_speed.py's "rerun" phase; a ratio asserted here measured the machine)."""
     _, report, _ = run
     t = report["time_s"]
-    assert 0 < t["logging"] < 0.1 * t["train"], t
+    assert 0 < t["logging"] < t["total"], t
 
 
 def test_report_names_what_the_bits_depend_on(run):
