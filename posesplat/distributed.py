@@ -93,7 +93,7 @@ class World:
             offset = 0
             for p in group:
                 k = p.numel()
-                p.grad = flat[offset:offset + k].view_as(p).clone()
+                p.grad = flat[offset:offset + k].view_as(p)  # views of the one buffer: no copy
                 offset += k
 
     def sum_(self, t: torch.Tensor) -> torch.Tensor:

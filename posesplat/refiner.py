@@ -526,11 +526,7 @@ class Refiner:
 
             def residual(x: torch.Tensor):
                 cams.pose_delta[index] = x
-                if bool(self._behind_the_scene(index)[0]):  # only this image moves: test it alone
-                    return None
-                _, _, img = self.render_view(index, 1)
-                r = img - target
-                return (r if weights is None else r * weights[0]).reshape(-1)
+                return self._camera_residual(index, target, weights)
 
             def jacobian(x: torch.Tensor) -> torch.Tensor:
                 cams.pose_delta[index] = x
@@ -582,11 +578,7 @@ class Refiner:
 
         def residual(i: int, x: torch.Tensor, y: torch.Tensor):
             put(i, x, y)
-            if bool(self._behind_the_scene(i)[0]):
-                return None
-            _, _, img = self.render_view(i, 1)
-            r = img - targets[i]
-            return (r if weights[i] is None else r * weights[i][0]).reshape(-1)
+            return self._camera_residual(i, targets[i], weights[i])
 
         def jacobian(i: int, x: torch.Tensor, y: torch.Tensor):
             put(i, x, y)
@@ -603,6 +595,15 @@ class Refiner:
         cams.pp_delta.copy_(y[:, 2:])
         self.lm_costs = [(before, after)]
         self.lm_s += time.perf_counter() - t0
+
+    def _camera_residual(self, index: int, target: torch.Tensor, weights) -> Optional[torch.Tensor]:
+        """[h*w*3] (render_view's colour - target, weighted) of image ``index`` at its current camera,
+        or None where that camera is thrown behind the scene (only this image moved: tested alone)."""
+        if bool(self._behind_the_scene(index)[0]):
+            return None
+        _, _, img = self.render_view(index, 1)
+        r = img - target
+        return (r if weights is None else r * weights[0]).reshape(-1)
 
     def _pose_jacobian(self, index: int, target: torch.Tensor, weights) -> torch.Tensor:
         """[h*w*3, 6] d (render_view's colour - target, weighted) / d pose_delta[index]."""
