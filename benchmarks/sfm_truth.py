@@ -10,6 +10,8 @@ In the same run, each of these is scored against the truth (``refine-cameras eva
 - ``colmap``: COLMAP's cameras, the input;
 - ``ba``: one ``pycolmap.bundle_adjustment`` of that model with focal length, principal point and
   extra (distortion) parameters free: the strongest simple baseline;
+- ``ka_ba``: the keypoints aligned photometrically (:func:`posesplat.keypoints.refine_keypoints`,
+  the default's first stage), then that same adjustment: what the keypoint stage alone brings;
 - ``posesplat``: ``refine-cameras`` with the default config;
 - ``posesplat_no_final_ba``: the same with ``cameras.final_ba=none``;
 - ``posesplat_from_truth`` (a diagnostic, not a method): the SfM model with the true cameras
@@ -45,13 +47,15 @@ sys.path.insert(0, str(ROOT))  # the checkout this script lies in, not another i
 import pycolmap  # noqa: E402
 
 from posesplat.environment import describe, print_results  # noqa: E402
+from posesplat.keypoints import refine_keypoints  # noqa: E402
 from posesplat.metrics import bundle_adjust, pose_errors  # noqa: E402
+from posesplat.scene import Scene  # noqa: E402
 from posesplat.truth import (fox_scene, garden_scene, run_sfm, tiny_scene, truth_model, truth_start_model,  # noqa: E402
                              write_photos)
 
 DATA = ROOT.parent / "shared" / "data"
 METRICS = ("rotation_deg", "translation_rel", "focal_pct", "pp_px")
-METHODS = ("colmap", "ba", "posesplat", "posesplat_no_final_ba", "posesplat_from_truth")
+METHODS = ("colmap", "ba", "ka_ba", "posesplat", "posesplat_no_final_ba", "posesplat_from_truth")
 # the photometric fit alone, from the truth
 FROM_TRUTH = ["cameras.initial_ba=none", "cameras.track_weight=0", "cameras.final_ba=none"]
 # fox: the splats come from refine-cameras itself with the cameras held (COLMAP's are the truth's)
@@ -192,6 +196,13 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             ba = bundle_adjust(rec, poses=True, focal=True, principal_point=True, distortion=True)
             row["ba"] = dict(_scores(ba, truth), time_s=time.perf_counter() - t0)
+        if "ka_ba" in a.methods:
+            t0 = time.perf_counter()
+            ka, ka_report = refine_keypoints(rec, Scene(rec, folder / "images").read_photo)
+            ka_s = time.perf_counter() - t0
+            ba = bundle_adjust(ka, poses=True, focal=True, principal_point=True, distortion=True)
+            row["ka_ba"] = dict(_scores(ba, truth), time_s=time.perf_counter() - t0, keypoints_s=ka_s,
+                                moved=ka_report["moved"], shift_px=ka_report["shift_px"])
         for method, extra in (("posesplat", []), ("posesplat_no_final_ba", ["cameras.final_ba=none"]),
                               ("posesplat_from_truth", FROM_TRUTH)):
             if method in a.methods:

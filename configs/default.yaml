@@ -60,6 +60,12 @@ cameras:
                           # sees keeps its intrinsics): SfM holds the principal point at the centre and guesses the
                           # distortion; the photos then undistort with its distortion, the splats seed from its
                           # points. none | all (not where most images have a camera of their own)
+  keypoints: photometric  # before the adjustment: each track's keypoints aligned photometrically to its reference
+                          # keypoint (patch Gauss-Newton on the photos, gain and bias), so the adjustment works on
+                          # sub-pixel tracks instead of SIFT's (garden: keypoint error 0.14 -> 0.12 px); none | photometric
+  keypoint_patch_radius: 5  # [1, 50] px: the patch aligned is (2r+1)^2 photo pixels
+  keypoint_max_shift: 2.0   # (0.0, 1000.0] px: a keypoint that would move further keeps its SfM position
+  keypoint_min_ncc: 0.8     # [-1.0, 1.0] so does one whose aligned patch correlates less with the reference's
   track_weight: 0.05      # [0.0, 1e6] the model's keypoints in the loss too: weight x mean Huber (2 px) reprojection cost of
                           # the image's keypoints against its tracks' points (triangulated afresh at each restart); without
                           # it the photometric fit moves the principal point 0.6-2.3 px away from the initial adjustment's

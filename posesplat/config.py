@@ -191,6 +191,13 @@ class CamerasConfig:
     # the input's camera centres; the photos undistort with its distortion and the splats start
     # from its points. Not where most images have a camera of their own. none | all
     initial_ba: Literal["none", "all"] = "all"
+    # before that: every track's keypoints moved to where the photos agree with its reference
+    # keypoint (posesplat.keypoints: patch Gauss-Newton on the photos' intensities), so the
+    # adjustment and the track term work on sub-pixel tracks instead of SIFT's; none | photometric
+    keypoints: Literal["none", "photometric"] = "photometric"
+    keypoint_patch_radius: int = _f(5, 1, 50)  # px: the aligned patch is (2r+1)^2 photo pixels
+    keypoint_max_shift: float = _f(2.0, 0.0, 1000.0, lo_open=True)  # px: a keypoint that would move further stays
+    keypoint_min_ncc: float = _f(0.8, -1.0, 1.0)  # a keypoint whose aligned patch correlates less stays
     # the model's keypoints in the photometric loss too: this weight x the mean Huber cost (full-
     # resolution pixels, 2 px) of the image's reprojection residuals against its tracks' points
     # (held, triangulated afresh at each splat restart); pulls the cameras to the tracks where the

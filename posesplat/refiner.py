@@ -27,6 +27,7 @@ from .densify import make_strategy
 from .distributed import SINGLE, World
 from .errors import InputError
 from .gaussians import Splats, active_sh_degree
+from .keypoints import KeypointOptions, refine_keypoints
 from .lm import block_levenberg_marquardt, levenberg_marquardt
 from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale,
                       with_cameras)
@@ -189,19 +190,53 @@ class Refiner:
         self.ba_s = self.ba_splats_s = 0.0  # seconds in it and in the splat-only steps after it
 
     def _initial_adjustment(self) -> Optional[dict]:
-        """``cameras.initial_ba``: the scene adopts its model bundle-adjusted with every intrinsic
-        free (:func:`posesplat.tracks.adjust_everything`); returns what it did (None: not asked)."""
+        """``cameras.keypoints`` and ``cameras.initial_ba``: the scene adopts its model with the
+        keypoints aligned photometrically (:func:`posesplat.keypoints.refine_keypoints`), then
+        bundle-adjusted with every intrinsic free (:func:`posesplat.tracks.adjust_everything`);
+        returns what they did (None: neither asked)."""
         c, scene = self.cfg.cameras, self.scene
-        if c.initial_ba == "none" or not c.any_refined:
+        if not c.any_refined:
             return None
         rec = scene.reconstruction
+        ka = moved = None
+        if c.keypoints != "none" and len(rec.points3D) > 0:
+            t0 = time.perf_counter()
+            opts = KeypointOptions(patch_radius=c.keypoint_patch_radius, max_shift_px=c.keypoint_max_shift,
+                                   min_ncc=c.keypoint_min_ncc)
+            moved, ka = refine_keypoints(rec, scene.read_photo, opts)
+            ka["time_s"] = time.perf_counter() - t0
+        if c.initial_ba == "none":
+            if ka is None:
+                return None
+            scene.adopt(moved)
+            return {"mode": "none", "keypoints": dict(ka, adopted=True)}
+        out, report = self._bundle_adjust_first(rec)
+        if ka is not None:
+            # the aligned keypoints stay only where the adjustment fits them better than SfM's: where
+            # the photos' patches are not views of one surface (the demo's overlapping blobs, whose
+            # parallax no planar warp follows) the alignment moves them by ~1 px and the fit worsens
+            out_ka, report_ka = self._bundle_adjust_first(moved)
+            after = lambda r: r.get("reprojection_px", {}).get("after", math.inf)
+            adopted = out_ka is not None and after(report_ka) < after(report)
+            ka.update(adopted=adopted, reprojection_px_without=after(report), reprojection_px_with=after(report_ka))
+            if adopted:
+                out, report = out_ka, report_ka
+            report = dict(report, keypoints=ka)
+        if out is not None:
+            scene.adopt(out)
+        return report
+
+    def _bundle_adjust_first(self, rec) -> tuple[Optional[object], dict]:
+        """``cameras.initial_ba`` on ``rec``: the model bundle-adjusted (None where skipped) and what
+        the adjustment did."""
+        c, scene = self.cfg.cameras, self.scene
         lone = lone_camera_ids(rec)
         lone_set = set(lone)
         lone_images = sum(1 for iid in rec.reg_image_ids() if int(rec.image(iid).camera_id) in lone_set)
         if lone_images > 0.5 * rec.num_reg_images():
-            return {"mode": c.initial_ba, "skipped": "most images have a camera of their own"}
+            return None, {"mode": c.initial_ba, "skipped": "most images have a camera of their own"}
         if len(rec.points3D) == 0:
-            return {"mode": c.initial_ba, "skipped": "no points"}
+            return None, {"mode": c.initial_ba, "skipped": "no points"}
         names = {im.name: im.image_id for im in scene.images}
         fixed_images = [names[n] for n in c.fixed_images if n in names]
         fixed_cameras = sorted(lone_set | {int(cid) for cid in c.fixed_cameras})
@@ -216,7 +251,7 @@ class Refiner:
 
         out = adjust(rec)
         if not finite(out):
-            return {"mode": c.initial_ba, "skipped": "the adjustment gave non-finite cameras"}
+            return None, {"mode": c.initial_ba, "skipped": "the adjustment gave non-finite cameras"}
         # once more from points triangulated under the adjusted cameras: from the input's points
         # (triangulated from wrong cameras) the first can stop in a local minimum (fox seed 2: the
         # distortion at 0.004 instead of 0.056, the principal point 22 px off; the second reaches
@@ -227,15 +262,16 @@ class Refiner:
             rounds.append(reprojection_errors(again)["mean"])
             if rounds[1] <= rounds[0]:
                 out = again
-        V0 = scene.viewmats()
-        before = {cid: [float(v) for v in rec.camera(cid).params] for cid in sorted(rec.cameras)}
-        scene.adopt(out)
-        moved = rotation_angle_deg(scene.viewmats()[:, :3, :3] @ V0[:, :3, :3].transpose(1, 2))
-        return {"mode": c.initial_ba, "held_cameras": fixed_cameras,
-                "reprojection_px": {"before": reprojection_errors(rec)["mean"], "after": min(rounds), "rounds": rounds},
-                "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
-                "cameras": {str(cid): {"before": before[cid], "after": [float(v) for v in out.camera(cid).params]}
-                            for cid in sorted(out.cameras)}}
+        ids = [im.image_id for im in scene.images]
+        R0 = torch.from_numpy(np.stack([image_pose(rec, i)[:3, :3] for i in ids]))
+        R1 = torch.from_numpy(np.stack([image_pose(out, i)[:3, :3] for i in ids]))
+        moved = rotation_angle_deg(R1 @ R0.transpose(1, 2))
+        return out, {"mode": c.initial_ba, "held_cameras": fixed_cameras,
+                     "reprojection_px": {"before": reprojection_errors(rec)["mean"], "after": min(rounds), "rounds": rounds},
+                     "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
+                     "cameras": {str(cid): {"before": [float(v) for v in rec.camera(cid).params],
+                                            "after": [float(v) for v in out.camera(cid).params]}
+                                 for cid in sorted(out.cameras)}}
 
     def _restart_points(self) -> tuple[torch.Tensor, torch.Tensor]:
         """[P,3] points and [P,3] colours a restart seeds from (``splats.restart_points``)."""

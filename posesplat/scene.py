@@ -1109,6 +1109,7 @@ class Scene:
                 raise InputError(path, f"image {iid} of the model {why.replace('a regular file', 'an image file')}")
             self.images.append(ImageInfo(len(self.images), iid, img.name, img.camera_id, T, path))
         self._index_of = {im.image_id: im.index for im in self.images}
+        self._id_of_name = {im.name: im.image_id for im in self.images}
         self._cache = _LRUCache(cache_bytes)
         self._maps = _LRUCache(max(cache_bytes // 4, 64 << 20))
         self._undistort_K: dict[int, tuple[float, float, float, float]] = {}  # where not the model's
@@ -1276,6 +1277,18 @@ class Scene:
         return cv2.resize(img, (cam.render_width, cam.render_height), interpolation=cv2.INTER_AREA)
 
     # --- images ---------------------------------------------------------------------------
+    def read_photo(self, name: str) -> np.ndarray:
+        """The photo of the image named ``name`` as it is on disk: OpenCV's BGR(A) or grey array,
+        its dtype (uint8, uint16, float), at its camera's full resolution, not undistorted, not
+        cached. Raises InputError naming the file if it is missing, unreadable or of another size."""
+        info = self.images[self._index_of[self._id_of_name[name]]]
+        cam = self.cameras[info.camera_id]
+        img = _read_image_file(info.path)
+        h, w = img.shape[:2]
+        if (w, h) != (cam.width, cam.height):
+            raise InputError(info.path, _size_mismatch((w, h), cam, self.downscale))
+        return img
+
     def load_full(self, index: int) -> np.ndarray:
         """The undistorted image at FULL resolution, float32 [H,W,3] RGB in [0,1] (not cached)."""
         info = self.images[index]
