@@ -10,6 +10,8 @@ In the same run, each of these is scored against the truth (``refine-cameras eva
 - ``colmap``: COLMAP's cameras, the input;
 - ``ba``: one ``pycolmap.bundle_adjustment`` of that model with focal length, principal point and
   extra (distortion) parameters free: the strongest simple baseline;
+- ``ba_cauchy``: the same with Cauchy's robust loss at 1 px (SIFT's keypoint errors have a long
+  tail: fox's reach 4.5 px against a median of 0.3);
 - ``ka_ba``: the keypoints aligned photometrically (:func:`posesplat.keypoints.refine_keypoints`,
   the default's first stage), then that same adjustment: what the keypoint stage alone brings;
 - ``posesplat``: ``refine-cameras`` with the default config;
@@ -55,7 +57,7 @@ from posesplat.truth import (fox_scene, garden_scene, run_sfm, tiny_scene, truth
 
 DATA = ROOT.parent / "shared" / "data"
 METRICS = ("rotation_deg", "translation_rel", "focal_pct", "pp_px")
-METHODS = ("colmap", "ba", "ka_ba", "posesplat", "posesplat_no_final_ba", "posesplat_from_truth")
+METHODS = ("colmap", "ba", "ba_cauchy", "ka_ba", "posesplat", "posesplat_no_final_ba", "posesplat_from_truth")
 # the photometric fit alone, from the truth
 FROM_TRUTH = ["cameras.initial_ba=none", "cameras.track_weight=0", "cameras.final_ba=none"]
 # fox: the splats come from refine-cameras itself with the cameras held (COLMAP's are the truth's)
@@ -114,8 +116,9 @@ def build_scene(name: str, cache: Path):
     return scene, folder
 
 
-def sfm_model(folder: Path, variant: str) -> Path:
-    """pycolmap's SfM of the scene's photos with a ``variant`` camera (built once)."""
+def sfm_model(folder: Path, variant: str, threads: int = 0) -> Path:
+    """pycolmap's SfM of the scene's photos with a ``variant`` camera (built once; ``threads`` 0:
+    all cores, whose mapper is not deterministic; 1: the same model every time)."""
     model = folder / f"sfm-{variant}" / "sparse-input"
     if not (model / "cameras.bin").exists():
         # another variant's features and matches where there are some: extraction and exhaustive
@@ -123,7 +126,7 @@ def sfm_model(folder: Path, variant: str) -> Path:
         dbs = sorted(folder.glob("sfm-*/work/database.db"))
         done = [d for d in dbs if (d.parents[1] / "sparse-input" / "cameras.bin").exists()]
         rec = run_sfm(folder / "images", folder / f"sfm-{variant}" / "work", camera_model=variant,
-                      database=done[0] if done else None)
+                      threads=threads, database=done[0] if done else None)
         model.mkdir(parents=True, exist_ok=True)
         rec.write_binary(str(model))
     return model
@@ -173,6 +176,7 @@ def main(argv=None) -> int:
                     help="config overrides for the posesplat runs (both)")
     ap.add_argument("--label", default="", help="a name for the runs' folders, so other --set runs do not reuse them")
     ap.add_argument("--threads", type=int, default=1, help="kernel threads of each posesplat run")
+    ap.add_argument("--sfm-threads", type=int, default=0, help="pycolmap's threads for the SfM (0: all; 1: deterministic)")
     ap.add_argument("--parallel", type=int, default=2, help="posesplat runs side by side")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--md", type=Path)
@@ -185,7 +189,7 @@ def main(argv=None) -> int:
     results: dict[str, dict] = {}
     jobs = []
     for variant in a.variants:
-        model = sfm_model(folder, variant)
+        model = sfm_model(folder, variant, a.sfm_threads)
         rec = pycolmap.Reconstruction(str(model))
         cam = next(iter(rec.cameras.values()))
         row = results[variant] = {"registered": rec.num_reg_images(), "of": len(scene.poses),
@@ -196,6 +200,10 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             ba = bundle_adjust(rec, poses=True, focal=True, principal_point=True, distortion=True)
             row["ba"] = dict(_scores(ba, truth), time_s=time.perf_counter() - t0)
+        if "ba_cauchy" in a.methods:
+            t0 = time.perf_counter()
+            ba = bundle_adjust(rec, poses=True, focal=True, principal_point=True, distortion=True, cauchy_px=1.0)
+            row["ba_cauchy"] = dict(_scores(ba, truth), time_s=time.perf_counter() - t0)
         if "ka_ba" in a.methods:
             t0 = time.perf_counter()
             ka, ka_report = refine_keypoints(rec, Scene(rec, folder / "images").read_photo)

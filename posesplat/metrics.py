@@ -349,7 +349,7 @@ def with_cameras(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | 
 
 
 def _adjuster(work: pycolmap.Reconstruction, *, poses: bool, focal: bool, principal_point: bool, distortion: bool,
-              constant_images=(), constant_cameras=()) -> pycolmap.CeresBundleAdjuster:
+              constant_images=(), constant_cameras=(), cauchy_px: float = 0.0) -> pycolmap.CeresBundleAdjuster:
     """pycolmap's Ceres bundle adjuster of ``work`` in place, as :func:`bundle_adjust` describes."""
     config = pycolmap.BundleAdjustmentConfig()
     for iid in work.reg_image_ids():
@@ -365,18 +365,22 @@ def _adjuster(work: pycolmap.Reconstruction, *, poses: bool, focal: bool, princi
     options.print_summary = False
     options.ceres.solver_options.num_threads = 1
     options.ceres.solver_options.max_num_iterations = 200
+    if cauchy_px > 0:
+        options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        options.ceres.loss_function_scale = cauchy_px
     return pycolmap.create_default_ceres_bundle_adjuster(options, config, work)
 
 
 def bundle_adjust(rec: pycolmap.Reconstruction, *, poses: bool, focal: bool = False, principal_point: bool = False,
-                  distortion: bool = False, constant_images=(), constant_cameras=()) -> pycolmap.Reconstruction:
+                  distortion: bool = False, constant_images=(), constant_cameras=(),
+                  cauchy_px: float = 0.0) -> pycolmap.Reconstruction:
     """pycolmap's bundle adjustment of a copy of ``rec`` on its feature tracks: the 3D points always
     move, the poses and intrinsics as asked (the rest held), never those of ``constant_images``
-    (image ids) and ``constant_cameras`` (camera ids). One solver thread: the same result on every
-    machine."""
+    (image ids) and ``constant_cameras`` (camera ids). Squared residuals, or Cauchy's robust loss of
+    scale ``cauchy_px`` (px) where > 0. One solver thread: the same result on every machine."""
     work = pycolmap.Reconstruction(rec)
     _adjuster(work, poses=poses, focal=focal, principal_point=principal_point, distortion=distortion,
-              constant_images=constant_images, constant_cameras=constant_cameras).solve()
+              constant_images=constant_images, constant_cameras=constant_cameras, cauchy_px=cauchy_px).solve()
     return work
 
 

@@ -7,22 +7,11 @@ import pycolmap
 import pytest
 import torch
 
+from posesplat.demo import _look_at  # world-to-camera, OpenCV axes, up = -y
 from posesplat.keypoints import KeypointOptions, refine_keypoints
 
 W, H, F = 240, 180, 220.0
 K = (F, F, 121.3, 88.6)
-
-
-def _look_at(eye, target) -> np.ndarray:
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, -1.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, -R @ eye
-    return T
 
 
 def _texture(p: np.ndarray, rng_seed: int = 3) -> np.ndarray:
@@ -179,3 +168,36 @@ def test_both_warps_recover_the_keypoints(affine):
     rec, poses, _ = _SCENE
     out, _ = refine_keypoints(rec, _reader(), KeypointOptions(affine=affine))
     assert np.median(_consistency_errors(out, poses)) < 0.05
+
+
+def _plane_refiner(tmp_path, flat: bool):
+    import cv2
+
+    from posesplat.config import apply_overrides, load_config
+    from posesplat.refiner import Refiner
+    from posesplat.scene import Scene
+
+    rec, poses, _ = _SCENE
+    (tmp_path / "images").mkdir()
+    (tmp_path / "sparse").mkdir()
+    for i, T in enumerate(poses):
+        cv2.imwrite(str(tmp_path / "images" / f"im{i}.png"), _render(T, flat))
+    rec.write_text(str(tmp_path / "sparse"))
+    cfg = apply_overrides(load_config(None), ["optim.threads=1", "cameras.focal=false", "cameras.principal_point=false"])
+    return Refiner(Scene.load(tmp_path / "sparse", tmp_path / "images"), cfg)
+
+
+@pytest.mark.parametrize("flat", [False, True])
+def test_the_pipeline_adopts_the_aligned_keypoints_only_where_the_adjustment_fits_them_better(tmp_path, flat):
+    """The refiner's first stage: textured photos align the keypoints, the adjustment then fits
+    them better, and the scene works on them; flat photos move nothing and SfM's keypoints stay."""
+    rec, poses, _ = _SCENE
+    r = _plane_refiner(tmp_path, flat)
+    ka = r.initial_ba_report["keypoints"]
+    kps = _keypoints(r.scene.reconstruction)
+    if flat:
+        assert ka["moved"] == 0 and not ka["adopted"]
+        assert all(np.array_equal(kps[i], k) for i, k in _keypoints(rec).items())
+    else:
+        assert ka["adopted"] and ka["reprojection_px_with"] < 0.5 * ka["reprojection_px_without"]
+        assert np.median(_consistency_errors(r.scene.reconstruction, poses)) < 0.05

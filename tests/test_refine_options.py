@@ -634,7 +634,7 @@ def test_the_initial_adjustment_keeps_the_better_of_its_two_rounds(tmp_path_fact
         return out
 
     monkeypatch.setattr(refine_module, "adjust_everything", spoiled)
-    r = _demo_refiner(tmp_path_factory, [])
+    r = _demo_refiner(tmp_path_factory, ["cameras.keypoints=none"])  # two rounds only: SfM's keypoints
     rounds = r.initial_ba_report["reprojection_px"]["rounds"]
     assert len(calls) == 2 and len(rounds) == 2
     assert rounds[bad_round] > rounds[1 - bad_round] + 0.5  # 6 px off shows in the reprojection

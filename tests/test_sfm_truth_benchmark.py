@@ -17,7 +17,7 @@ def run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sfm_truth")
     out, md = tmp / "r.json", tmp / "r.md"
     assert bench.main(["--scene", "tiny", "--cache", str(tmp / "cache"), "--variants", "PINHOLE",
-                       "--methods", "colmap", "ba", "posesplat", "posesplat_from_truth", "--parallel", "1", "--json", str(out),
+                       "--methods", "colmap", "ba", "ba_cauchy", "ka_ba", "posesplat", "posesplat_from_truth", "--parallel", "1", "--sfm-threads", "1", "--json", str(out),
                        "--md", str(md)]) == 0
     return json.loads(out.read_text()), md.read_text(), tmp / "cache"
 
@@ -29,13 +29,22 @@ def test_the_scene_goes_through_pycolmaps_sfm_and_every_method_is_scored(run):
     # SfM held the principal point at the image centre: the truth's is (6, -5) px off it
     assert row["colmap_camera"][2:] == [160.0, 120.0]
     assert row["colmap"]["pp_px"] == pytest.approx(math.hypot(6, 5), abs=1e-6)
-    for method in ("colmap", "ba", "posesplat"):
+    for method in ("colmap", "ba", "ba_cauchy", "ka_ba", "posesplat"):
         assert all(math.isfinite(row[method][k]) for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px"))
         assert row[method]["images"] == 10
     # the photos are JPEGs rendered at 2x, the truth a camera-only model
     assert len(list((cache / "tiny" / "images").glob("*.jpg"))) == 10
     assert (cache / "tiny" / "truth" / "images.txt").exists()
     assert f"| ba | {row['ba']['rotation_deg']:.4g} |" in md
+
+
+def test_the_keypoint_stage_is_scored_on_its_own(run):
+    """ka_ba: the keypoints aligned on the photos, then the same adjustment; it moved keypoints,
+    by sub-pixel amounts, and its cameras differ from the plain adjustment's."""
+    row = run[0]["results"]["PINHOLE"]
+    assert row["ka_ba"]["moved"] > 0 and 0 < row["ka_ba"]["shift_px"]["median"] < 1.0
+    assert row["ka_ba"]["rotation_deg"] != row["ba"]["rotation_deg"]
+    assert row["ba_cauchy"]["rotation_deg"] != row["ba"]["rotation_deg"]
 
 
 def test_the_baseline_frees_the_principal_point(run):
