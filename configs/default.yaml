@@ -91,12 +91,12 @@ cameras:
                           # (skipped when final_ba moves the poses: it would overwrite them)
   lm_jacobian: exact      # the pose LM's Jacobian: exact (one forward-mode render pass) | differences (12 renders)
   lm_intrinsics: false    # the LM moves every camera's focal lengths and principal point too, jointly with the poses
-  final_ba: none          # at the end, the poses (and focal lengths) re-adjusted to the model's own feature tracks:
-                          # a bundle adjustment, points triangulated from the cameras (never points3D), the
-                          # principal points held where the photometric fit put them; none | poses | poses+focal |
-                          # all (the shared cameras' principal points free too); not where most images have a camera
-                          # of their own. none: with the tracks in the loss (track_weight) it only undoes the photos'
-                          # share (garden through SfM: rotation 0.049 deg without it, 0.096 with it; docs/accuracy.md)
+  final_ba: all           # at the end, the cameras re-adjusted to the model's own feature tracks (the aligned keypoints
+                          # where `keypoints` kept them): a bundle adjustment, points triangulated from the cameras (never
+                          # points3D), the distortion held; none | poses | poses+focal (principal points held where the
+                          # photometric fit put them) | all (those free too); not where most images have a camera of their
+                          # own. all: the cameras end where the keypoints and tracks put them (garden through SfM: 0.044 deg,
+                          # 0.18 px; none: 0.057 deg, 0.22 px, translation 0.00025 against 0.00032; docs/accuracy.md)
   final_ba_splat_steps: 300  # [0, 1000000] splat-only steps after it, cameras held, so the splats fit the adjusted cameras
                           # (fox: 23.5 dB; 600 steps 23.7, 1200 23.9, each 300 about a minute on 2 cores)
   lone_pp_from_tracks: 1.0 # [0.0, 10000.0] with poses+focal: a camera one image alone sees (the others sharing theirs) takes its

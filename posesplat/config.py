@@ -238,11 +238,13 @@ class CamerasConfig:
     # the LM moves every camera's focal lengths and principal point too, jointly with all the
     # poses (the poses eliminated per image; exact Jacobians whatever lm_jacobian says)
     lm_intrinsics: bool = False
-    # after that: the poses (and focal lengths) re-adjusted to the model's own feature tracks, a
-    # bundle adjustment with the points triangulated from the cameras and the principal points
-    # held where the photometric fit put them (the tracks hardly pin those); none | poses | poses+focal.
+    # after that: the cameras re-adjusted to the model's own feature tracks (the aligned keypoints
+    # where cameras.keypoints kept them), a bundle adjustment with the points triangulated from the
+    # cameras and the distortion held; none | poses | poses+focal (principal points held where the
+    # photometric fit put them) | all (those free too: it ends where the keypoints and the tracks
+    # put the cameras, garden 0.044 deg / 0.18 px against 0.057 / 0.22 with none; docs/accuracy.md).
     # When it moves the poses, the pose LM above is skipped: the adjustment would overwrite it
-    final_ba: Literal["none", "poses", "poses+focal", "all"] = "none"
+    final_ba: Literal["none", "poses", "poses+focal", "all"] = "all"
     final_ba_splat_steps: int = _f(300, 0, MAX_STEPS)  # splat-only steps after it, cameras held, so the splats fit them
     # with poses+focal: a camera that one image alone sees (the others sharing theirs) takes its
     # principal point from the tracks too where they pin it to this 1-sigma (full-resolution px) or
