@@ -195,6 +195,7 @@ class Refiner:
         bundle-adjusted with every intrinsic free (:func:`posesplat.tracks.adjust_everything`);
         returns what they did (None: neither asked)."""
         c, scene = self.cfg.cameras, self.scene
+        self.keypoints_s = 0.0
         if not c.any_refined:
             return None
         rec = scene.reconstruction
@@ -204,7 +205,7 @@ class Refiner:
             opts = KeypointOptions(patch_radius=c.keypoint_patch_radius, max_shift_px=c.keypoint_max_shift,
                                    min_ncc=c.keypoint_min_ncc)
             moved, ka = refine_keypoints(rec, scene.read_photo, opts)
-            ka["time_s"] = time.perf_counter() - t0
+            self.keypoints_s = time.perf_counter() - t0  # in the report's time_s, with the other timings
         if c.initial_ba == "none":
             if ka is None:
                 return None
@@ -1016,7 +1017,7 @@ class Refiner:
             "skipped_steps": self.skipped,
             "gaussians": len(self.splats),
             "conditioning_px_per_unit": self.hints,
-            "time_s": {"initial_ba": self.initial_ba_s, "train": train_s, "camera_polish": self.polish_s, "camera_lm": self.lm_s,
+            "time_s": {"keypoints": self.keypoints_s, "initial_ba": self.initial_ba_s - self.keypoints_s, "train": train_s, "camera_polish": self.polish_s, "camera_lm": self.lm_s,
                        "final_ba": self.ba_s, "final_ba_splats": self.ba_splats_s,
                        "communication": self.world.comm_s},  # in the data-parallel collectives
             # the final pose Levenberg-Marquardt (cameras.lm_iterations): mean Huber loss of the
