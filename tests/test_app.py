@@ -15,6 +15,8 @@ import posesplat
 from posesplat import cli
 from posesplat.config import ConfigError
 
+pytestmark = pytest.mark.slow  # runs the refiner or subprocesses: pytest -m "not slow" leaves it out
+
 FEW = {"data": {"downscale": 1}, "optim": {"steps": 40}, "cameras": {"warmup": 10, "lm_iterations": 0},
        "splats": {"restart_at": [], "densify_from": 10, "densify_until": 30, "densify_every": 10, "sh_degree": 0},
        "run": {"checkpoint_every": 0}}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from shared_data import FOX, needs
 
 
@@ -41,6 +42,7 @@ def test_eval_scores_against_a_reference_of_cameras_only(tmp_path, capsys):
     assert err["num_images"] == 50 and err["common_rotation"]["rotation_deg_without_common"]["median"] < 0.05
 
 
+@pytest.mark.slow
 def test_a_reader_that_leaves_early_gets_no_traceback(tmp_path):
     """`refine-cameras eval ... | head`: the pipe is closed before the table is written. The command
     ends quietly (exit 1) instead of printing a BrokenPipeError traceback."""
@@ -58,6 +60,7 @@ def test_a_reader_that_leaves_early_gets_no_traceback(tmp_path):
     assert err == ""
 
 
+@pytest.mark.slow
 def test_the_demo_improves_every_median_it_prints(tmp_path):
     """refine-cameras --demo: rotation, translation, focal length and principal point all end
     closer to the truth than the input model's."""
@@ -71,6 +74,7 @@ def test_the_demo_improves_every_median_it_prints(tmp_path):
         assert ref["after"][k]["median"] < ref["before"][k]["median"], k
 
 
+@pytest.mark.slow
 def test_an_auto_downscale_is_resolved_and_written_down(tmp_path, demo):
     """data.downscale 0 renders at the power of two that data.min_long_side asks for, and the run's
     config.yaml and checkpointed config say which (a resume resolves it alike)."""

@@ -28,6 +28,8 @@ from colmap_text import edit_data_line
 from posesplat.scene import image_pose, set_image_pose
 from small_models import subset_text_model
 
+pytestmark = pytest.mark.slow  # runs the refiner or subprocesses: pytest -m "not slow" leaves it out
+
 # A run that finishes in a few seconds (used for the one case that needs a finished run).
 TINY = ["--quiet", "--no-rerun", "--set", "optim.steps=20", "--set", "cameras.warmup=5",
         "--set", "data.downscale=4", "--set", "splats.densify_from=5", "--set", "splats.densify_until=15",

@@ -21,7 +21,7 @@ SHORT = ["--set", "optim.steps=150", "--set", "cameras.warmup=30", "--set", "spl
          "--set", "splats.densify_every=40", "--set", "run.checkpoint_every=50", "--set", "data.downscale=2",
          "--set", "optim.coarse_to_fine=[1]"]
 
-pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="uses /proc to find the workers")
+pytestmark = [pytest.mark.skipif(sys.platform != "linux", reason="uses /proc to find the workers"), pytest.mark.slow]
 
 
 def _cli(*args: str) -> list[str]:

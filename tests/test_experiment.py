@@ -17,6 +17,8 @@ from posesplat.metrics import pose_errors
 from posesplat.plots import plot_before_after, plot_errors_vs_noise, plot_pose_errors
 from posesplat.scene import load_model
 
+pytestmark = pytest.mark.slow  # runs the refiner or subprocesses: pytest -m "not slow" leaves it out
+
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TINY = "[optim.steps=30, cameras.warmup=10, data.downscale=2, rerun.enabled=false, 'optim.coarse_to_fine=[1]', run.quiet=true"
 EXPERIMENT = f"""\

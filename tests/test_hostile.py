@@ -27,6 +27,8 @@ import torch
 from test_cli_errors import PREFIX, TINY, cli, listing, tree_hashes
 from small_models import subset_text_model
 
+pytestmark = pytest.mark.slow  # runs the refiner or subprocesses: pytest -m "not slow" leaves it out
+
 HERE = Path(__file__).parent
 # long enough to be interrupted or raced; a checkpoint every 20 steps
 LONG = ["--quiet", "--no-rerun", "--set", "cameras.warmup=10", "--set", "data.downscale=4",

@@ -260,6 +260,7 @@ def test_retriangulated_reprojection_error_judges_the_cameras(fox):
     assert same["mean"] == pytest.approx(moved["mean"], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_tracks_intrinsics_covariance_matches_the_spread_of_its_estimates(tmp_path):
     """The demo's true model, its keypoints re-drawn 12 times as exact projections plus 0.5 px noise:
     the fitted principal points scatter around the truth as the covariance says (its variance is

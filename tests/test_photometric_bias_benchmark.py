@@ -8,6 +8,9 @@ import json
 import math
 
 from benchmark_scripts import load_benchmark
+import pytest
+
+pytestmark = pytest.mark.slow  # runs the refiner or subprocesses: pytest -m "not slow" leaves it out
 
 
 def test_the_classic_blur_biases_the_intrinsics_more_the_smaller_the_render(tmp_path):

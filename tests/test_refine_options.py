@@ -12,6 +12,8 @@ from posesplat.config import apply_overrides, load_config
 from posesplat.refiner import Refiner
 from posesplat.scene import Scene
 
+pytestmark = pytest.mark.slow  # runs the refiner or subprocesses: pytest -m "not slow" leaves it out
+
 
 _demo_dir = demo_scene_dir  # the session's shared demo folder (tests/conftest.py)
 

@@ -23,6 +23,8 @@ import pytest
 import torch
 import yaml
 
+pytestmark = pytest.mark.slow  # runs the refiner or subprocesses: pytest -m "not slow" leaves it out
+
 
 COMMON = ["--quiet", "--no-rerun", "--set", "cameras.warmup=10", "--set", "data.downscale=4",
           "--set", "splats.densify_from=10", "--set", "splats.densify_until=30", "--set", "splats.densify_every=10"]

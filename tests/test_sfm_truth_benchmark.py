@@ -10,6 +10,8 @@ import math
 import pytest
 from benchmark_scripts import load_benchmark
 
+pytestmark = pytest.mark.slow  # runs the refiner or subprocesses: pytest -m "not slow" leaves it out
+
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
