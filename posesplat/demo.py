@@ -4,7 +4,9 @@
 painted cube) into 16 photos with the posesplat renderer and writes them beside two COLMAP models:
 ``sparse/0`` is what a slightly-off SfM would give (principal point held at the image centre,
 focal 2% long, poses off by ~0.5 degrees and 1% of the scene radius, points with noisy tracks),
-``reference/0`` the true cameras. Deterministic for a seed.
+``reference/0`` the true cameras. Deterministic for a seed. ``num_images`` and ``size`` make larger
+versions of the same scene (the same ring, more views; the intrinsics scaled with the size), for
+measuring how a run's cost grows with the image count (``benchmarks/scale.py``).
 """
 
 from __future__ import annotations
@@ -98,13 +100,13 @@ def demo_splats(seed: int = 0) -> dict:
                 colors=colors.astype(np.float32))
 
 
-def demo_cameras() -> list[np.ndarray]:
+def demo_cameras(num_images: int = NUM_IMAGES) -> list[np.ndarray]:
     """The true world-to-camera poses: a ring around the still life at two heights, with some
     roll. (A single ring at one height would leave fy nearly unobservable: a vertical stretch of
     the scene would mimic it.)"""
     poses = []
-    for i in range(NUM_IMAGES):
-        a = 2 * math.pi * i / NUM_IMAGES
+    for i in range(num_images):
+        a = 2 * math.pi * i / num_images
         high = i % 2 == 1
         eye = (4.0 * math.cos(a) + 0.4, -2.9 if high else -0.9, 4.0 * math.sin(a) + 0.3)
         T = _look_at(eye, (0.4, -0.45, 0.35))
@@ -115,10 +117,10 @@ def demo_cameras() -> list[np.ndarray]:
     return poses
 
 
-def _render(splats: dict, T: np.ndarray, K) -> tuple[np.ndarray, np.ndarray]:
+def _render(splats: dict, T: np.ndarray, K, size=(WIDTH, HEIGHT)) -> tuple[np.ndarray, np.ndarray]:
     t = {k: torch.from_numpy(v) for k, v in splats.items()}
     args = (t["means"], t["quats"], t["scales"], t["opacities"], t["colors"],
-            torch.from_numpy(T.astype(np.float32)), torch.tensor(K, dtype=torch.float32), WIDTH, HEIGHT)
+            torch.from_numpy(T.astype(np.float32)), torch.tensor(K, dtype=torch.float32), *size)
     bg = torch.tensor([0.55, 0.62, 0.7])
     img = render(*args, background=bg).image
     # depth map for the visibility of track points: the alpha-weighted camera depth
@@ -147,31 +149,44 @@ def _perturb_pose(T: np.ndarray, rng: np.random.Generator, rot_deg: float, trans
     return out
 
 
-def _model(poses, K, points, observations) -> pycolmap.Reconstruction:
+def _model(poses, K, points, observations, size=(WIDTH, HEIGHT)) -> pycolmap.Reconstruction:
     rec = pycolmap.Reconstruction()
-    cam = pycolmap.Camera(model="PINHOLE", width=WIDTH, height=HEIGHT, params=list(K), camera_id=1)
+    cam = pycolmap.Camera(model="PINHOLE", width=size[0], height=size[1], params=list(K), camera_id=1)
     rec.add_camera_with_trivial_rig(cam)
     for i, T in enumerate(poses):
         kps = np.array([uv for _, uv in observations[i]], dtype=np.float64).reshape(-1, 2)
-        im = pycolmap.Image(name=f"view_{i:02d}.png", keypoints=kps, camera_id=1, image_id=i + 1)
+        im = pycolmap.Image(name=_name(i, len(poses)), keypoints=kps, camera_id=1, image_id=i + 1)
         rec.add_image_with_trivial_frame(im, _rigid(T))
+    elements = [[] for _ in points]  # one pass, in image then keypoint order: linear in the observations
+    for i, obs in enumerate(observations):
+        for k, (pi, _) in enumerate(obs):
+            elements[pi].append((i + 1, k))
     for pid_index, (xyz, rgb) in enumerate(points):
         track = pycolmap.Track()
-        for i, obs in enumerate(observations):
-            for k, (pi, _) in enumerate(obs):
-                if pi == pid_index:
-                    track.add_element(i + 1, k)
+        for image_id, k in elements[pid_index]:
+            track.add_element(image_id, k)
         if track.length() >= 2:
             rec.add_point3D(xyz, track, (np.clip(rgb, 0, 1) * 255).astype(np.uint8))
     return rec
 
 
-def make_demo(folder: str | os.PathLike, seed: int = 0) -> Path:
-    """Write the demo scene into ``folder`` (images/, sparse/0, reference/0) and return it."""
+def _name(i: int, n: int) -> str:
+    return f"view_{i:0{max(2, len(str(n - 1)))}d}.png"
+
+
+def make_demo(folder: str | os.PathLike, seed: int = 0, num_images: int = NUM_IMAGES,
+              size: tuple[int, int] = (WIDTH, HEIGHT)) -> Path:
+    """Write the demo scene into ``folder`` (images/, sparse/0, reference/0) and return it.
+
+    ``num_images`` views on the ring, photos of ``size`` (width, height) pixels, the intrinsics
+    ``TRUE_K`` scaled by ``width / WIDTH``; the defaults are the embedded demo."""
     folder = Path(folder)
     rng = np.random.default_rng(seed + 1)
     splats = demo_splats(seed)
-    poses = demo_cameras()
+    poses = demo_cameras(num_images)
+    W, H = size
+    s = W / WIDTH
+    true_k = TRUE_K if size == (WIDTH, HEIGHT) else tuple(float(v) * s for v in TRUE_K)
     tmp = folder.with_name(folder.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "images").mkdir(parents=True)
@@ -179,24 +194,24 @@ def make_demo(folder: str | os.PathLike, seed: int = 0) -> Path:
     pick = rng.choice(len(splats["means"]), 2500, replace=False)
     pts = splats["means"][pick].astype(np.float64)
     observations = [[] for _ in poses]
-    fx, fy, cx, cy = TRUE_K
+    fx, fy, cx, cy = true_k
     for i, T in enumerate(poses):
-        img, depth = _render(splats, T, TRUE_K)
-        cv2.imwrite(str(tmp / "images" / f"view_{i:02d}.png"),
+        img, depth = _render(splats, T, true_k, size)
+        cv2.imwrite(str(tmp / "images" / _name(i, num_images)),
                     cv2.cvtColor((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR))
         pc = pts @ T[:3, :3].T + T[:3, 3]
         u, v = fx * pc[:, 0] / pc[:, 2] + cx, fy * pc[:, 1] / pc[:, 2] + cy
-        for k in np.flatnonzero((pc[:, 2] > 0.1) & (u >= 0) & (u < WIDTH) & (v >= 0) & (v < HEIGHT)):
+        for k in np.flatnonzero((pc[:, 2] > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)):
             if pc[k, 2] <= depth[int(v[k]), int(u[k])] + 0.05:
                 observations[i].append((int(k), (u[k] + rng.normal(0, 0.3), v[k] + rng.normal(0, 0.3))))
     points = [(pts[k] + rng.normal(0, 0.005, 3), splats["colors"][pick[k]]) for k in range(len(pts))]
     radius = float(np.median([np.linalg.norm(-T[:3, :3].T @ T[:3, 3]) for T in poses]))
     noisy = [_perturb_pose(T, rng, 0.5, 0.01 * radius) for T in poses]
-    sfm_K = (fx * 1.02, fy * 1.02, WIDTH / 2, HEIGHT / 2)
-    for name, P, K in (("sparse", noisy, sfm_K), ("reference", poses, TRUE_K)):
+    sfm_K = (fx * 1.02, fy * 1.02, W / 2, H / 2)
+    for name, P, K in (("sparse", noisy, sfm_K), ("reference", poses, true_k)):
         out = tmp / name / "0"
         out.mkdir(parents=True)
-        _model(P, K, points, observations).write_binary(str(out))
+        _model(P, K, points, observations, size).write_binary(str(out))
     if folder.exists():
         shutil.rmtree(folder)
     os.replace(tmp, folder)
