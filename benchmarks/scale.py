@@ -2,8 +2,11 @@
 """How a refine-cameras run's cost grows with the number of images; prints JSON.
 
 For each image count N (default 100, 300 and 1,000) it builds the demo scene with N views at
-640x480 (``posesplat.demo.make_demo(num_images=N, size=...)``: the same still life and ring, the
-same kind of SfM-like input), cached under ``~/.cache/posesplat/scale`` (outside the repository),
+640x480 (``posesplat.demo.make_demo``: the same still life and ring, the same kind of SfM-like
+input) with 20 track points per view, each point observed in 12 consecutive views (as SfM's tracks,
+which do not span a capture; ``--points-per-image``, ``--track-length``; ``--track-length 0``: every
+view that sees a point, on 2,500 points, the embedded demo's tracks), cached under
+``~/.cache/posesplat/scale`` (outside the repository),
 and runs ``refine-cameras`` on it with the default config and ``--set`` overrides (by default
 300 steps, no splat re-fit after the final adjustment, no checkpoints), each run in a child
 process of its own so that its peak memory is its own. It reports, per N:
@@ -41,20 +44,26 @@ CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "posesp
 DEFAULT_SETS = ["optim.steps=300", "cameras.final_ba_splat_steps=0", "run.checkpoint_every=0"]
 
 
-def build(n: int, size: tuple[int, int]) -> tuple[Path, float]:
-    """The cached scene of ``n`` views at ``size``, and the seconds it took to build (0 if cached)."""
+def build(n: int, size: tuple[int, int], points_per_image: int = 20, track_length: int = 12) -> tuple[Path, float]:
+    """The cached scene of ``n`` views at ``size``, and the seconds it took to build (0 if cached).
+    ``track_length`` 0: every view that sees a point observes it, on the demo's 2,500 points."""
     from posesplat.demo import make_demo
 
-    folder = CACHE / f"demo-{n}-{size[0]}x{size[1]}"
+    tracks = f"-{points_per_image}ppi-t{track_length}" if track_length else ""
+    folder = CACHE / f"demo-{n}-{size[0]}x{size[1]}{tracks}"
     if (folder / "reference" / "0" / "images.bin").exists():
         return folder, 0.0
     folder.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    make_demo(folder, num_images=n, size=size)
+    if track_length:
+        make_demo(folder, num_images=n, size=size, num_points=points_per_image * n, track_length=track_length)
+    else:
+        make_demo(folder, num_images=n, size=size)
     return folder, time.perf_counter() - t0
 
 
-def child(n: int, size: tuple[int, int], threads: int, sets: list[str]) -> dict:
+def child(n: int, size: tuple[int, int], threads: int, sets: list[str], points_per_image: int = 20,
+          track_length: int = 12) -> dict:
     import pycolmap
     import yaml
 
@@ -63,7 +72,7 @@ def child(n: int, size: tuple[int, int], threads: int, sets: list[str]) -> dict:
     from posesplat.metrics import pose_errors
     from refine_speed import PhaseTimer, calibration, instrument
 
-    folder, build_s = build(n, size)
+    folder, build_s = build(n, size, points_per_image, track_length)
     timer = PhaseTimer()
     cal = calibration(threads)
     instrument(timer)
@@ -87,7 +96,9 @@ def child(n: int, size: tuple[int, int], threads: int, sets: list[str]) -> dict:
     before_steps = t.get("load", 0.0) + t.get("initial_ba", 0.0)
     cache_mb = yaml.safe_load(config)["data"]["cache_mb"]
     return {
-        "images": n, "size": list(size), "build_s": round(build_s, 1), "wall_s": round(wall, 2),
+        "images": n, "size": list(size), "points_per_image": points_per_image if track_length else None,
+        "track_length": track_length or None, "observations": report.get("initial_ba", {}).get("keypoints", {}).get("observations"),
+        "build_s": round(build_s, 1), "wall_s": round(wall, 2),
         "phases_s": {k: round(v, 3) for k, v in sorted(t.items())},
         "startup_s": round(before_steps, 3), "startup_ms_per_image": round(1000 * before_steps / n, 2),
         "steps": steps, "ms_per_step": round(1000 * t.get("steps", 0.0) / max(steps, 1), 1),
@@ -103,6 +114,9 @@ def main(argv=None) -> int:
     ap.add_argument("--images", type=int, nargs="+", default=[100, 300, 1000])
     ap.add_argument("--size", type=int, nargs=2, default=[640, 480], metavar=("W", "H"))
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--points-per-image", type=int, default=20, help="track points per view (with --track-length)")
+    ap.add_argument("--track-length", type=int, default=12,
+                    help="views that observe each point (consecutive); 0: all that see it, on the demo's 2,500 points")
     ap.add_argument("--set", action="append", default=[], dest="sets", metavar="KEY=VALUE",
                     help=f"config overrides after the benchmark's own ({' '.join(DEFAULT_SETS)})")
     ap.add_argument("--json", type=Path)
@@ -110,11 +124,14 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     sets = DEFAULT_SETS + a.sets
     if a.child:
-        print(json.dumps(child(a.child, tuple(a.size), a.threads, sets)))
+        print(json.dumps(child(a.child, tuple(a.size), a.threads, sets, a.points_per_image, a.track_length)))
         return 0
+    doc = {"benchmark": "scale", "threads": a.threads, "sets": sets, "points_per_image": a.points_per_image,
+           "track_length": a.track_length}
     results = []
     for n in a.images:
-        cmd = [sys.executable, __file__, "--child", str(n), "--size", *map(str, a.size), "--threads", str(a.threads)]
+        cmd = [sys.executable, __file__, "--child", str(n), "--size", *map(str, a.size), "--threads", str(a.threads),
+               "--points-per-image", str(a.points_per_image), "--track-length", str(a.track_length)]
         cmd += [x for s in a.sets for x in ("--set", s)]
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         run = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
@@ -122,9 +139,11 @@ def main(argv=None) -> int:
             sys.stderr.write(run.stderr)
             return run.returncode
         results.append(json.loads(run.stdout.strip().splitlines()[-1]))
+        if a.json:  # what is measured so far, in case a later, larger run does not finish
+            a.json.write_text(json.dumps(dict(doc, results=results), indent=2) + "\n")
         print(json.dumps({k: results[-1][k] for k in ("images", "wall_s", "startup_s", "ms_per_step", "peak_memory_mb")}),
               file=sys.stderr)
-    doc = {"benchmark": "scale", "threads": a.threads, "sets": sets, "results": results}
+    doc["results"] = results
     from posesplat.environment import print_results
 
     print_results(doc, a.json)

@@ -170,16 +170,33 @@ def _model(poses, K, points, observations, size=(WIDTH, HEIGHT)) -> pycolmap.Rec
     return rec
 
 
+def _bounded_tracks(observations: list, num_points: int, length: int, rng: np.random.Generator) -> list:
+    """Each point's observations cut to ``length`` consecutive ones of the views that see it."""
+    views = [[] for _ in range(num_points)]
+    for i, obs in enumerate(observations):
+        for k, _ in obs:
+            views[k].append(i)
+    keep = set()
+    for k, vs in enumerate(views):
+        start = int(rng.integers(0, len(vs) - length + 1)) if len(vs) > length else 0
+        keep.update((k, i) for i in vs[start:start + length])
+    return [[(k, uv) for k, uv in obs if (k, i) in keep] for i, obs in enumerate(observations)]
+
+
 def _name(i: int, n: int) -> str:
     return f"view_{i:0{max(2, len(str(n - 1)))}d}.png"
 
 
 def make_demo(folder: str | os.PathLike, seed: int = 0, num_images: int = NUM_IMAGES,
-              size: tuple[int, int] = (WIDTH, HEIGHT)) -> Path:
+              size: tuple[int, int] = (WIDTH, HEIGHT), num_points: int = 2500,
+              track_length: int | None = None) -> Path:
     """Write the demo scene into ``folder`` (images/, sparse/0, reference/0) and return it.
 
     ``num_images`` views on the ring, photos of ``size`` (width, height) pixels, the intrinsics
-    ``TRUE_K`` scaled by ``width / WIDTH``; the defaults are the embedded demo."""
+    ``TRUE_K`` scaled by ``width / WIDTH``; ``num_points`` track points (splat centres). Each point
+    is observed in every view that sees it, or, with ``track_length`` L, in L consecutive ones of
+    them (from a random start): SfM's tracks do not span a whole capture, and a ring of many
+    views would otherwise give tracks as long as a third of it. The defaults are the embedded demo."""
     folder = Path(folder)
     rng = np.random.default_rng(seed + 1)
     splats = demo_splats(seed)
@@ -191,7 +208,7 @@ def make_demo(folder: str | os.PathLike, seed: int = 0, num_images: int = NUM_IM
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "images").mkdir(parents=True)
     # track points: a subset of the splat centres, seen where they are not hidden
-    pick = rng.choice(len(splats["means"]), 2500, replace=False)
+    pick = rng.choice(len(splats["means"]), num_points, replace=False)
     pts = splats["means"][pick].astype(np.float64)
     observations = [[] for _ in poses]
     fx, fy, cx, cy = true_k
@@ -204,6 +221,8 @@ def make_demo(folder: str | os.PathLike, seed: int = 0, num_images: int = NUM_IM
         for k in np.flatnonzero((pc[:, 2] > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)):
             if pc[k, 2] <= depth[int(v[k]), int(u[k])] + 0.05:
                 observations[i].append((int(k), (u[k] + rng.normal(0, 0.3), v[k] + rng.normal(0, 0.3))))
+    if track_length is not None:
+        observations = _bounded_tracks(observations, len(pts), track_length, rng)
     points = [(pts[k] + rng.normal(0, 0.005, 3), splats["colors"][pick[k]]) for k in range(len(pts))]
     radius = float(np.median([np.linalg.norm(-T[:3, :3].T @ T[:3, 3]) for T in poses]))
     noisy = [_perturb_pose(T, rng, 0.5, 0.01 * radius) for T in poses]
