@@ -31,9 +31,10 @@ try:
 except ImportError:  # pragma: no cover - not POSIX: no folder locks
     fcntl = None
 
-from .atomic import temp_dir
+from .atomic import temp_dir, write_atomic
 from .environment import describe
 from .errors import DiskFullError, InputError, not_a_regular_file
+from .log import logger as log
 
 __all__ = ["refine", "Result", "SCHEMA_VERSION", "DEMO_OVERRIDES", "run_refine", "launch_workers", "write_model", "checkpoint_path", "demo_scene", "is_user_error",
            "write_json", "received_signals", "check_out"]
@@ -76,15 +77,9 @@ def _save_checkpoint(path: Path, refiner, cfg_dict: dict) -> None:
     buf = io.BytesIO()  # serialised first: its size is known, and a full disk shows as OSError
     torch.save({"config": cfg_dict, "refiner": refiner.resume_state()}, buf)
     data = buf.getbuffer()
-    tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        write_atomic(path, data, tmp=path.with_name(path.name + ".tmp"))  # a fixed name: _clear_stale finds it
     except OSError as e:
-        tmp.unlink(missing_ok=True)
         if e.errno in _NO_SPACE:
             raise DiskFullError(path, "the checkpoint", len(data), _free_bytes(path.parent)) from None
         raise
@@ -262,9 +257,7 @@ def _publish(stage: Path, out: Path) -> None:
 
 
 def write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=float))
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(obj, indent=1, default=float))
 
 
 def _progress(cfg, quiet: bool):
@@ -381,12 +374,14 @@ def _run_main(model: Path, images: Path, out: Path, cfg, world, *, quiet: bool, 
               rerun_live: Optional[Sequence[str]], reference: Optional[Path], resume: bool) -> dict:
     from .config import dump_yaml, to_dict
     from .gaussians import save_ply
+    from .io import load_model, write_refined_model
     from .refiner import Interrupted, Refiner
-    from .scene import load_model, write_refined_model
 
     t_start = time.perf_counter()
     check_out(out, [("model folder", Path(model)), ("images folder", Path(images))])
     scene, cfg = _load_scene(model, images, cfg)
+    log.debug(f"loaded {len(scene)} images of {len(scene.cameras)} camera(s) from {model} ({scene.model_format}); "
+              f"fitting at 1/{scene.downscale:g} of full resolution")
     refiner = None
     armed, deferred = [False], []
 
@@ -439,6 +434,7 @@ def _run_main(model: Path, images: Path, out: Path, cfg, world, *, quiet: bool, 
                 logger.close()
         if logger is not None:
             result.report["time_s"]["logging"] = logger.time_s
+        _log_stages(result.report)
 
         def stop_point():  # a SIGINT/SIGTERM while the outputs are written stops before the next one
             if refiner.stop_requested:
@@ -501,11 +497,11 @@ def _output_bytes(scene, splats) -> int:
     """About how many bytes the outputs take: the model as big as the input's (the same records;
     text a tenth more for the numbers' lengths), the PLY exactly, 64 KiB for report and config."""
     from .gaussians import ply_field_names
-    from .scene import _MODEL_FILE_NAMES
+    from .io import MODEL_FILE_NAMES
 
     model = 0
     if scene.model_path is not None:
-        for name in _MODEL_FILE_NAMES:
+        for name in MODEL_FILE_NAMES:
             f = Path(scene.model_path) / name
             if name.endswith(scene.model_format) and f.is_file():
                 model += f.stat().st_size
@@ -535,11 +531,11 @@ def _reserve(folder: Path, nbytes: int) -> None:
 def _read_back(folder: Path, scene, needed: int, out: Path) -> None:
     """Check the written model (pycolmap's writers do not report a failed write: on a full disk
     they leave short files): it must read back with as many cameras, images and points."""
-    from .scene import _precheck
+    from .io.colmap_check import precheck
 
     rec = scene.reconstruction
     try:
-        raw = _precheck(folder, scene.model_format)
+        raw = precheck(folder, scene.model_format)
         ok = (len(raw.cameras), len(raw.images), len(raw.point_ids)) == (
             rec.num_cameras(), rec.num_images(), rec.num_points3D())
     except InputError:
@@ -549,6 +545,16 @@ def _read_back(folder: Path, scene, needed: int, out: Path) -> None:
         if free is not None and free < needed:
             raise DiskFullError(out, "the refined model", needed, free)
         raise InputError(out, "the refined model did not read back as written (a disk or file system error?)")
+
+
+def _log_stages(report: dict) -> None:
+    """What each stage did, at DEBUG (``refine-cameras -v``)."""
+    ka = (report.get("initial_ba") or {}).get("keypoints")
+    if ka:
+        log.debug(f"keypoint stage: {ka.get('moved', 0)} of {ka.get('observations', 0)} keypoints aligned, "
+                  + ("adopted" if ka.get("adopted") else "not adopted (the adjustment fits the input's better)"))
+    times = ", ".join(f"{k} {v:.1f} s" for k, v in report.get("time_s", {}).items() if isinstance(v, (int, float)) and v > 0)
+    log.debug(f"stages: {times}")
 
 
 def _summary(errors: dict) -> dict:
@@ -566,7 +572,7 @@ def demo_scene() -> Path:
     tag = hashlib.sha256(Path(demo.__file__).read_bytes()).hexdigest()[:12]
     scene_dir = Path(tempfile.gettempdir()) / f"posesplat-demo-scene-{tag}"
     if not (scene_dir / "sparse" / "0").is_dir():
-        print(f"building the demo scene in {scene_dir} ...", file=sys.stderr)
+        log.info(f"building the demo scene in {scene_dir} ...")
         demo.make_demo(scene_dir)
     return scene_dir
 
@@ -615,7 +621,7 @@ class Result:
     @property
     def intrinsics(self) -> dict[int, tuple[float, float, float, float]]:
         """Camera id -> refined (fx, fy, cx, cy), full-resolution pixels."""
-        from .scene import pinhole_intrinsics
+        from .io import pinhole_intrinsics
 
         return {int(cid): tuple(float(v) for v in pinhole_intrinsics(cam)) for cid, cam in self.model.cameras.items()}
 

@@ -28,7 +28,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .scene import SINGLE_FOCAL_MODELS, all_observations, downscaled_size
+from .io import SINGLE_FOCAL_MODELS, all_observations
+from .scene import downscaled_size
 
 __all__ = ["se3_exp", "so3_hat", "rotation_angle_deg", "CameraParams", "conditioning_hints"]
 

@@ -33,6 +33,7 @@ from .app import (
     write_model,
 )
 from .errors import InputError
+from .log import configure as configure_logging
 
 SUBCOMMANDS = ("refine", "perturb", "eval", "experiment", "view", "config")  # refine: also without its name
 
@@ -54,7 +55,8 @@ def _refine_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, metavar="N",
                    help="data-parallel processes on this machine (torchrun's launcher; each renders its "
                         "own images, rank 0 writes); for several machines run torchrun yourself")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no notes: warnings and errors only")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="say what each stage did (logging's DEBUG level)")
     p.add_argument("--no-rerun", action="store_true", help="do not write out/refine.rrd")
     p.add_argument("--rerun", nargs="+", metavar=("MODE", "ADDR"),
                    help="'spawn' opens the Rerun viewer live, 'connect [ADDR]' streams to a running one "
@@ -102,6 +104,7 @@ def main_refine(argv: Sequence[str]) -> int:
     p = _refine_parser()
     a = p.parse_args(argv)
     debug = a.debug
+    configure_logging(quiet=a.quiet, verbose=a.verbose)
     if a.workers < 1:
         p.error(f"--workers must be >= 1, got {a.workers}")
     if a.workers > 1 and "WORLD_SIZE" not in os.environ:
@@ -163,7 +166,7 @@ def _signal_status() -> int:
 def main_perturb(argv: Sequence[str]) -> int:
     from .config import NoiseSpec
     from .experiment import perturbed_model
-    from .scene import load_model
+    from .io import load_model
 
     p = argparse.ArgumentParser(prog="refine-cameras perturb", description="Write a perturbed copy of a model.")
     p.add_argument("model")
@@ -191,8 +194,8 @@ def main_perturb(argv: Sequence[str]) -> int:
 
 
 def main_eval(argv: Sequence[str]) -> int:
+    from .io import load_model
     from .metrics import errors_markdown, pose_errors
-    from .scene import load_model
 
     p = argparse.ArgumentParser(prog="refine-cameras eval",
                                 description="Pose and intrinsics errors of PRED against REF after a Sim(3) alignment.")

@@ -22,7 +22,14 @@ from typing import Dict, Optional, Tuple
 
 import torch
 
-from .gaussians import PARAM_NAMES, Splats, edit_splats, quat_to_rotmat, reset_opacity, zero_optimizer_rows
+from .gaussians import (
+    PARAM_NAMES,
+    Splats,
+    edit_splats,
+    quat_to_rotmat,
+    reset_opacity,
+    zero_optimizer_rows,
+)
 from .render_output import RenderOutput
 
 __all__ = ["Strategy", "NoDensification", "Densifier", "MCMCDensifier", "make_strategy"]

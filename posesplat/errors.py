@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 import stat
 
-__all__ = ["InputError", "DiskFullError", "file_kind", "not_a_regular_file", "megabytes"]
+__all__ = ["InputError", "DiskFullError", "file_kind", "not_a_regular_file", "megabytes", "clip_text"]
 
 
 def _one_line(text: str) -> str:
@@ -81,3 +81,8 @@ class DiskFullError(InputError):
             amount += f", {megabytes(free)} free"
         super().__init__(path, f"the disk is full (no space left writing {what}: {amount}); "
                                "free some space or choose another place")
+
+
+def clip_text(text: str, n: int = 60) -> str:
+    """``text`` cut to ``n`` characters with "..." (a name quoted in a one-line message)."""
+    return text if len(text) <= n else text[: n - 3] + "..."

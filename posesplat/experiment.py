@@ -44,7 +44,6 @@ import argparse
 import csv
 import io
 import math
-import os
 import re
 import sys
 import time
@@ -54,6 +53,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
+from .atomic import write_atomic
 from .errors import InputError
 
 __all__ = ["Cell", "COLUMNS", "noise_tag", "plan", "run_experiment", "write_results", "main_experiment"]
@@ -179,7 +179,7 @@ class _Models:
 
     def load(self, path: Path):
         """``load_model(path)``, cached."""
-        from .scene import load_model
+        from .io import load_model
 
         key = ("model", str(path))
         if key not in self._cache:
@@ -188,8 +188,8 @@ class _Models:
 
     def errors(self, pred: Path, ref: Path) -> dict:
         """``pose_errors(pred, ref)``, cached; only ``ref`` (an input model) stays loaded."""
+        from .io import load_model
         from .metrics import pose_errors
-        from .scene import load_model
 
         key = ("errors", str(pred), str(ref))
         if key not in self._cache:
@@ -393,9 +393,7 @@ def _markdown(exp, rows: Sequence[dict], n_grid: int) -> str:
 
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    write_atomic(path, text)
 
 
 def write_results(exp, rows: Sequence[dict], out: Optional[Path] = None, *, n_grid: Optional[int] = None) -> list[Path]:

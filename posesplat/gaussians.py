@@ -43,13 +43,13 @@ from __future__ import annotations
 
 import math
 import os
-import secrets
 from typing import Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 from torch import nn
 
+from .atomic import atomic_file
 from .conventions import SH_C0
 from .geometry import quat_to_rotmat  # noqa: F401  (re-exported: posesplat.gaussians.quat_to_rotmat)
 
@@ -390,8 +390,8 @@ def save_ply(splats: Splats, path: Union[str, os.PathLike]) -> None:
 
     Layout as the original 3DGS exporter: x y z, nx ny nz (zeros), f_dc_0..2, f_rest_* channel-major
     (all of R's higher coefficients, then G's, then B's), opacity (the logit), scale_0..2 (log),
-    rot_0..3 (w, x, y, z, as stored). The file is written to a temporary file in the same folder and
-    moved over ``path`` with os.replace, so a reader never sees a partial file.
+    rot_0..3 (w, x, y, z, as stored). It is written through :func:`posesplat.atomic.atomic_file`: a reader never sees a
+    partial file.
     """
     path = os.fspath(path)
     n = len(splats)
@@ -407,22 +407,9 @@ def save_ply(splats: Splats, path: Union[str, os.PathLike]) -> None:
               f"element vertex {n}\n"
               + "".join(f"property float {name}\n" for name in names)
               + "end_header\n").encode("ascii")
-    folder = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(header)
-            f.write(np.ascontiguousarray(data).tobytes())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_file(path) as f:
+        f.write(header)
+        f.write(np.ascontiguousarray(data).tobytes())
 
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",

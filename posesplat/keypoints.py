@@ -30,7 +30,7 @@ import pycolmap
 import torch
 import torch.nn.functional as F
 
-from .scene import image_pose, pinhole_intrinsics
+from .io import image_pose, pinhole_intrinsics
 
 __all__ = ["KeypointOptions", "refine_keypoints"]
 

@@ -31,7 +31,13 @@ import pycolmap
 import torch
 
 from .cameras import rotation_angle_deg
-from .scene import all_observations, image_pose, pinhole_intrinsics, set_image_pose, set_pinhole_intrinsics
+from .io import (
+    all_observations,
+    image_pose,
+    pinhole_intrinsics,
+    set_image_pose,
+    set_pinhole_intrinsics,
+)
 
 __all__ = [
     "Sim3",
@@ -338,7 +344,7 @@ def with_cameras(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | 
                  intrinsics: Mapping[int, object] | None = None) -> pycolmap.Reconstruction:
     """A copy of ``rec`` with some poses (image id -> T_cw) and pinhole intrinsics (camera id ->
     full-resolution (fx, fy, cx, cy), distortion kept) replaced."""
-    from .scene import set_image_pose
+    from .io import set_image_pose
 
     work = pycolmap.Reconstruction(rec)
     for iid, T in (viewmats or {}).items():

@@ -16,11 +16,12 @@ it, then renamed) and returns the path.
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Mapping, Optional, Sequence
 
 import numpy as np
+
+from .atomic import atomic_file
 
 __all__ = ["METRICS", "plot_pose_errors", "plot_before_after", "plot_errors_vs_noise"]
 
@@ -49,13 +50,8 @@ def _save(fig, path) -> Path:
     path = Path(path)
     if path.parent and not path.parent.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        fig.savefig(tmp, format="png", dpi=110)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_file(path) as f:
+        fig.savefig(f, format="png", dpi=110)
     return path
 
 

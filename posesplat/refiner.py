@@ -18,25 +18,38 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-
 from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
 from .config import Config
-from .gauge import camera_similarity
-from .geometry import apply_sim3, camera_centres, quat_mul, rotmat_to_quat
 from .densify import make_strategy
 from .distributed import SINGLE, World
 from .errors import InputError
+from .gauge import camera_similarity
 from .gaussians import Splats, active_sh_degree
+from .geometry import apply_sim3, camera_centres, quat_mul, rotmat_to_quat
+from .io import image_pose, pinhole_intrinsics
 from .keypoints import KeypointOptions, refine_keypoints
 from .lm import block_levenberg_marquardt, levenberg_marquardt
-from .metrics import (psnr, reprojection_errors, retriangulated_reprojection_errors, scene_scale,
-                      with_cameras)
+from .metrics import (
+    psnr,
+    reprojection_errors,
+    retriangulated_reprojection_errors,
+    scene_scale,
+    with_cameras,
+)
 from .render import render, render_jvp, set_num_threads
-from .scene import Scene, image_pose, pinhole_intrinsics, points3d
+from .scene import Scene, points3d
 from .ssim import WINDOW as _SSIM_WINDOW
 from .ssim import ssim_map
-from .tracks import (TrackTerm, adjust_everything, adjust_to_tracks, focal_lengths, lone_camera_ids, principal_points,
-                     principal_points_from_tracks, retriangulated)
+from .tracks import (
+    TrackTerm,
+    adjust_everything,
+    adjust_to_tracks,
+    focal_lengths,
+    lone_camera_ids,
+    principal_points,
+    principal_points_from_tracks,
+    retriangulated,
+)
 
 
 class Interrupted(Exception):

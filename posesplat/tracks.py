@@ -18,8 +18,8 @@ import pycolmap
 import torch
 
 from .gauge import camera_similarity
+from .io import all_observations, image_pose, pinhole_intrinsics
 from .metrics import bundle_adjust, tracks_intrinsics
-from .scene import all_observations, image_pose, pinhole_intrinsics
 
 
 @dataclass(frozen=True)

@@ -31,8 +31,8 @@ import pycolmap
 import torch
 
 from .gaussians import Splats, load_ply
+from .io import image_pose
 from .render import render
-from .scene import image_pose
 
 __all__ = ["TruthScene", "fox_scene", "garden_scene", "tiny_scene", "write_photos", "truth_model", "truth_start_model",
            "run_sfm"]
@@ -215,7 +215,7 @@ def truth_start_model(sfm: pycolmap.Reconstruction, truth: pycolmap.Reconstructi
     """``sfm`` (its keypoints and tracks) with every image's pose and every camera's intrinsics
     replaced by ``truth``'s (matched by image name; one true PINHOLE camera), any distortion set to
     0 (the photos have none) and the points triangulated from the true cameras."""
-    from .scene import set_image_pose, set_pinhole_intrinsics
+    from .io import set_image_pose, set_pinhole_intrinsics
     from .tracks import retriangulated
 
     work = pycolmap.Reconstruction(sfm)

@@ -60,6 +60,7 @@ import torch
 import torch.nn.functional as F
 
 from .geometry import camera_centres
+from .log import logger as log
 
 __all__ = ["RerunLogger", "main_view", "notebook_show", "recording_path"]
 
@@ -80,7 +81,7 @@ def _heat_lut() -> np.ndarray:
 
 
 def _warn(msg: str) -> None:
-    print(f"refine-cameras: warning: {msg}", file=sys.stderr)
+    log.warning(f"refine-cameras: warning: {msg}")
 
 
 def _reachable(url: str, timeout: float = 1.0) -> bool:
@@ -214,8 +215,8 @@ class RerunLogger:
     def _log_reference(self, ref, V0: np.ndarray) -> None:
         """The reference cameras, moved by a Sim(3) fitted to the camera centres of the images both
         models share (by name), so that they sit in the input's frame and scale."""
+        from .io import image_pose, pinhole_intrinsics
         from .metrics import align_sim3
-        from .scene import image_pose, pinhole_intrinsics
 
         by_name = {ref.image(i).name: i for i in ref.reg_image_ids()}
         shared = [im for im in self.scene.images if im.name in by_name]

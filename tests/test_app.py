@@ -69,25 +69,44 @@ def test_refine_refuses_a_wrong_key_by_name(demo, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-def _imports(path: Path) -> set[str]:
-    """The posesplat modules a module imports (anywhere in it, function-level imports included)."""
-    tree = ast.parse(path.read_text())
+def _module_name(pkg: Path, path: Path) -> str:
+    """``io.colmap`` for posesplat/io/colmap.py, ``io`` for posesplat/io/__init__.py."""
+    parts = list(path.relative_to(pkg).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _imports(pkg: Path, path: Path) -> set[str]:
+    """The posesplat modules a module imports (anywhere in it, function-level imports included),
+    as dotted names below the package (``io.colmap``); ``from . import x`` counts as both the
+    package and its module x."""
+    package = list(path.relative_to(pkg).parts[:-1])  # the package holding it ([] for posesplat itself)
     names = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom) and node.level == 1:
-            if node.module:
-                names.add(node.module.split(".")[0])
-            else:  # from . import x
-                names.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("posesplat."):
-            names.add(node.module.split(".")[1])
+    for node in ast.walk(ast.parse(path.read_text())):
+        if not isinstance(node, ast.ImportFrom):
+            continue
+        if node.level:
+            base = package[: len(package) - (node.level - 1)]
+            target = base + (node.module.split(".") if node.module else [])
+        elif node.module == "posesplat" or (node.module or "").startswith("posesplat."):
+            target = node.module.split(".")[1:]
+        else:
+            continue
+        if target:
+            names.add(".".join(target))
+        names.update(".".join(target + [a.name]) for a in node.names)
     return names
 
 
 def test_imports_point_one_way():
     pkg = Path(posesplat.__file__).parent
-    graph = {p.stem: _imports(p) for p in pkg.glob("*.py")}
+    graph = {_module_name(pkg, p): _imports(pkg, p) for p in sorted(pkg.rglob("*.py"))}
+    graph = {m: {d for d in deps if d in graph and d != m} for m, deps in graph.items()}
+    assert "io.colmap" in graph["scene"] and "scene" in graph["refiner"]  # the walk sees the edges
     assert "cli" not in set().union(*(v for k, v in graph.items() if k != "cli")), "only the CLI may import the CLI"
+    # io/ is below everything that reads a model: it imports nothing of the package but errors and atomic
+    for m, deps in graph.items():
+        if m == "io" or m.startswith("io."):
+            assert all(d in ("errors", "atomic") or d.startswith("io.") for d in deps), (m, deps)
     # no cycle anywhere: a depth-first search finds no back edge
     state: dict[str, int] = {}
 
