@@ -135,6 +135,7 @@ def scale_intrinsics(intrinsics, from_size: Sequence[int], to_size: Sequence[int
 
 
 
+@dataclass(frozen=True)
 class CameraInfo:
     """One COLMAP camera, seen as the pinhole camera of its (undistorted) images.
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-import logging
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -27,14 +29,15 @@ def test_configure_sets_the_level_of_the_flags(capsys, quiet, verbose, shown):
     assert capsys.readouterr().err.splitlines() == shown
 
 
-def test_a_library_user_sees_warnings_bare_without_configuring(capsys):
-    logger.handlers[:] = []
-    logger.setLevel(logging.NOTSET)
-    logger.propagate = True
-    from posesplat import viz
-
-    viz._warn("no viewer")
-    assert capsys.readouterr().err.strip() == "refine-cameras: warning: no viewer"
+def test_a_library_user_sees_warnings_bare_without_configuring():
+    """No logging set up (a script that imports posesplat): a warning reaches stderr as it is, an
+    info note does not."""
+    code = ("from posesplat import viz; from posesplat.log import logger; "
+            "logger.info('a note'); viz._warn('no viewer')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.strip() == "refine-cameras: warning: no viewer"
 
 
 @pytest.mark.slow
