@@ -7,6 +7,10 @@ folder renamed into place; never half a result, never into the inputs), with che
 a model the same way; :func:`demo_scene` builds the embedded demo. The command line
 (:mod:`posesplat.cli`) and the experiment runner (:mod:`posesplat.experiment`) call this module;
 it calls neither.
+
+Over 500 lines: a run's safety is one piece (staging, locks, stale-run cleanup, signals, disk
+space, read-back, checkpoints, workers), and splitting it would spread that one protocol over
+several files.
 """
 
 from __future__ import annotations

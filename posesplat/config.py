@@ -27,6 +27,10 @@ to ``data.downscale`` (factor 2 with downscale 4 renders at 1/8 of full resoluti
 the steps at which each next level starts: ``len(coarse_to_fine) - 1`` strictly increasing steps in
 ``(0, steps)``. ``OptimConfig.pyramid_levels()`` / ``pyramid_factor(step)`` and
 ``Config.downscale_at(step)`` compute the schedule so that no caller re-derives it.
+
+Over 500 lines: most of it is the six sections' fields, each with its range and its meaning (what
+``refine-cameras config --list`` prints); the merge and check code is kept (rather than pydantic or
+tyro) for its one-line messages naming the file or ``--set`` item, with a "did you mean".
 """
 
 from __future__ import annotations

@@ -16,6 +16,9 @@ There is no dense [pixels x Gaussians] matrix. Compositing works on a flat list 
    pairs with T_inclusive >= 1e-4 are a prefix per pixel and the rest are dropped (no grad);
 5. with grad: alpha per pair, the exclusive transmittance by a segmented cumulative sum of
    log(1 - alpha) per pixel in float64, weights alpha * T, index_add into the image.
+
+Over 500 lines: it mirrors every path of the kernels (classic and antialiased footprints, SH to
+degree 3, the special Gaussians) so the tests can compare each one.
 """
 
 from __future__ import annotations

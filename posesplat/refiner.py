@@ -3,6 +3,12 @@
 Data flows one way: Scene (images, input cameras) -> Refiner (splats, camera parameters,
 optimisers) -> per step: camera parameters -> viewmat, K -> render -> loss -> backward -> step ->
 densify -> log -> RefineResult (refined cameras in the input's frame and scale, splats, report).
+
+Over 500 lines, and knowingly: the stages before and after the steps (the keypoint stage and the
+initial adjustment, the camera polish, the pose LM, the final adjustment and its splat re-fit) are
+still methods here, sharing the refiner's state, rather than stage objects of their own
+(docs/architecture.md lists them in order). The densification strategies (densify.py), the
+kernels (render.py), the LM solver (lm.py) and the tracks (tracks.py) are outside.
 """
 
 from __future__ import annotations
