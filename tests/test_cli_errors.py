@@ -15,7 +15,6 @@ import os
 import shutil
 import struct
 import subprocess
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import numpy as np
 import pycolmap
 import pytest
 
+from cli_runner import run_cli
 from colmap_text import edit_data_line
 from posesplat.scene import image_pose, set_image_pose
 from small_models import subset_text_model
@@ -43,9 +43,9 @@ PREFIX = "refine-cameras: error: "
 
 
 def cli(*args: str, prefix: tuple = (), timeout: float = 120, cwd: str | os.PathLike = "/") -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.run([*prefix, sys.executable, "-m", "posesplat.cli", *args], capture_output=True,
-                          text=True, timeout=timeout, env=env, cwd=cwd)
+    """``python -m posesplat.cli ARGS`` in a new process (tests/cli_runner.py: forked from a server
+    that imported torch once; a plain subprocess under a ``prefix`` command)."""
+    return run_cli(args, cwd=cwd, timeout=timeout, prefix=prefix)
 
 
 def tree_hashes(*roots: Path) -> dict:

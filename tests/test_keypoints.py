@@ -201,3 +201,29 @@ def test_the_pipeline_adopts_the_aligned_keypoints_only_where_the_adjustment_fit
     else:
         assert ka["adopted"] and ka["reprojection_px_with"] < 0.5 * ka["reprojection_px_without"]
         assert np.median(_consistency_errors(r.scene.reconstruction, poses)) < 0.05
+
+
+@pytest.mark.slow
+def test_the_cameras_only_config_writes_the_initial_adjustments_cameras(demo):
+    """configs/cameras-only.yaml: the written cameras are those the keypoint stage and the initial
+    adjustment give (a Refiner built with the same config holds them), not the input's."""
+    from pathlib import Path
+
+    import posesplat
+    from posesplat.config import load_config
+    from posesplat.io import image_pose, load_model, pinhole_intrinsics
+    from posesplat.refiner import Refiner
+    from posesplat.scene import Scene
+
+    config = Path(__file__).resolve().parents[1] / "configs" / "cameras-only.yaml"
+    res = posesplat.refine(demo / "sparse" / "0", demo / "images", config)
+    adjusted = Refiner(Scene.load(demo / "sparse" / "0", demo / "images"), load_config(config)).scene.reconstruction
+    inp, _ = load_model(demo / "sparse" / "0")
+    assert res.report["iterations"] == 1
+    for iid in inp.reg_image_ids():
+        np.testing.assert_allclose(image_pose(res.model, iid), image_pose(adjusted, iid), atol=1e-9)
+        assert np.abs(image_pose(res.model, iid) - image_pose(inp, iid)).max() > 1e-4
+    for cid in inp.cameras:
+        got = pinhole_intrinsics(res.model.camera(cid))
+        np.testing.assert_allclose(got, pinhole_intrinsics(adjusted.camera(cid)), atol=1e-9)
+        assert abs(got[2] - pinhole_intrinsics(inp.camera(cid))[2]) > 0.5  # the principal point moved
