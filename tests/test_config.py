@@ -300,7 +300,7 @@ def test_dump_load_round_trip(tmp_path, path):
     cfg = apply_overrides(
         load_config(path),
         ["cameras.fixed_images=[0001.jpg, '0002.jpg']", "splats.lr_shN=1e-7", "optim.coarse_to_fine=[8, 2, 1]",
-         "optim.coarse_to_fine_switch=[10, 20]"],
+         "optim.steps=500", "optim.coarse_to_fine_switch=[10, 20]"],  # steps: cameras-only.yaml has 1
     )
     out = tmp_path / "sub" / "resolved.yaml"
     dump_yaml(cfg, out)
