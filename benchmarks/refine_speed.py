@@ -152,6 +152,17 @@ def child(scene: str, threads: int, sets: list[str]) -> dict:
             "calibration": cal, "environment": describe(threads)}
 
 
+def run_child(cmd: list[str]) -> dict | None:
+    """Run a benchmark's child process (this checkout first on its path); the JSON of its last
+    stdout line, or None (its stderr shown) where it failed."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    run = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
+    if run.returncode != 0:
+        sys.stderr.write(run.stderr)
+        return None
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
@@ -167,12 +178,10 @@ def main(argv=None) -> int:
     for scene in a.scenes:
         cmd = [sys.executable, __file__, "--child", scene, "--threads", str(a.threads)]
         cmd += [x for s in a.sets for x in ("--set", s)]
-        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        run = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
-        if run.returncode != 0:
-            sys.stderr.write(run.stderr)
-            return run.returncode
-        results.append(json.loads(run.stdout.strip().splitlines()[-1]))
+        result = run_child(cmd)
+        if result is None:
+            return 1
+        results.append(result)
     doc = {"benchmark": "refine_speed", "threads": a.threads, "sets": a.sets, "results": results}
     from posesplat.environment import print_results
 

@@ -30,7 +30,6 @@ import argparse
 import json
 import os
 import resource
-import subprocess
 import sys
 import tempfile
 import time
@@ -122,6 +121,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    from refine_speed import run_child
     sets = DEFAULT_SETS + a.sets
     if a.child:
         print(json.dumps(child(a.child, tuple(a.size), a.threads, sets, a.points_per_image, a.track_length)))
@@ -133,12 +133,10 @@ def main(argv=None) -> int:
         cmd = [sys.executable, __file__, "--child", str(n), "--size", *map(str, a.size), "--threads", str(a.threads),
                "--points-per-image", str(a.points_per_image), "--track-length", str(a.track_length)]
         cmd += [x for s in a.sets for x in ("--set", s)]
-        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        run = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
-        if run.returncode != 0:
-            sys.stderr.write(run.stderr)
-            return run.returncode
-        results.append(json.loads(run.stdout.strip().splitlines()[-1]))
+        result = run_child(cmd)
+        if result is None:
+            return 1
+        results.append(result)
         if a.json:  # what is measured so far, in case a later, larger run does not finish
             a.json.write_text(json.dumps(dict(doc, results=results), indent=2) + "\n")
         print(json.dumps({k: results[-1][k] for k in ("images", "wall_s", "startup_s", "ms_per_step", "peak_memory_mb")}),
