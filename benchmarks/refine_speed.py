@@ -121,6 +121,18 @@ def instrument(timer: PhaseTimer) -> None:
         timer.wrap(viz.RerunLogger, attr, "rerun")
 
 
+def timed_refine(argv: list[str], out: Path, what: str) -> tuple[float, dict]:
+    """``refine-cameras ARGV`` in this process: its wall time (s) and the report it wrote to ``out``."""
+    from posesplat import cli
+
+    t0 = time.perf_counter()
+    rc = cli.main_refine(argv)
+    wall = time.perf_counter() - t0
+    if rc != 0:
+        raise SystemExit(f"{what} exited {rc}")
+    return wall, json.loads((out / "report.json").read_text())
+
+
 def child(scene: str, threads: int, sets: list[str]) -> dict:
     from posesplat import cli
     from posesplat.environment import describe
@@ -137,12 +149,7 @@ def child(scene: str, threads: int, sets: list[str]) -> dict:
         else:
             argv = [str(DATA / "fox" / "sparse" / "0"), "--images", str(DATA / "fox" / "images"), "--out", str(out)]
         argv += ["--quiet", "--threads", str(threads)] + [x for s in sets for x in ("--set", s)]
-        t0 = time.perf_counter()
-        rc = cli.main_refine(argv)
-        wall = time.perf_counter() - t0
-        if rc != 0:
-            raise SystemExit(f"refine_speed: {scene} exited {rc}")
-        report = json.loads((out / "report.json").read_text())
+        wall, report = timed_refine(argv, out, f"refine_speed: {scene}")
     phases = {k: {"s": round(v, 3), "calls": timer.calls[k], "share": round(v / wall, 4)} for k, v in sorted(timer.total.items())}
     top = sum(v for k, v in timer.total.items() if "/" not in k)
     return {"scene": scene, "argv": argv, "wall_s": round(wall, 3), "phases": phases,

@@ -66,10 +66,9 @@ def child(n: int, size: tuple[int, int], threads: int, sets: list[str], points_p
     import pycolmap
     import yaml
 
-    from posesplat import cli
     from posesplat.environment import describe
     from posesplat.metrics import pose_errors
-    from refine_speed import PhaseTimer, calibration, instrument
+    from refine_speed import PhaseTimer, calibration, instrument, timed_refine
 
     folder, build_s = build(n, size, points_per_image, track_length)
     timer = PhaseTimer()
@@ -79,12 +78,7 @@ def child(n: int, size: tuple[int, int], threads: int, sets: list[str], points_p
         out = Path(tmp) / "out"
         argv = [str(folder / "sparse" / "0"), "--images", str(folder / "images"), "--out", str(out),
                 "--quiet", "--threads", str(threads)] + [x for s in sets for x in ("--set", s)]
-        t0 = time.perf_counter()
-        rc = cli.main_refine(argv)
-        wall = time.perf_counter() - t0
-        if rc != 0:
-            raise SystemExit(f"scale: {n} images exited {rc}")
-        report = json.loads((out / "report.json").read_text())
+        wall, report = timed_refine(argv, out, f"scale: {n} images")
         config = (out / "config.yaml").read_text()
         errors = {}
         for name, path in (("input", folder / "sparse" / "0"), ("refined", out / "sparse" / "0")):
