@@ -212,6 +212,14 @@ def _text_lines(path: Path):
     return [(i + 1, line.strip()) for i, line in enumerate(text.splitlines())]
 
 
+def _records(path: Path):
+    """(line number, tokens) of the non-empty, non-comment lines of a COLMAP text file (not for
+    images.txt, whose keypoint lines may be empty)."""
+    for lineno, line in _text_lines(path):
+        if line and not line.startswith("#"):
+            yield lineno, line.split()
+
+
 def _floats(path, lineno, tokens, what) -> np.ndarray:
     try:
         return np.array([float(t) for t in tokens], dtype=np.float64)
@@ -238,10 +246,7 @@ def _int(path, lineno, token, what, lo: int | None = 0, hi: int | None = U32) ->
 
 
 def _read_cameras_txt(path: Path, raw: _RawModel) -> None:
-    for lineno, line in _text_lines(path):
-        if not line or line.startswith("#"):
-            continue
-        tok = line.split()
+    for lineno, tok in _records(path):
         if len(tok) < 4:
             raise InputError(path, f"line {lineno}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]")
         cid = _int(path, lineno, tok[0], "camera id")
@@ -300,10 +305,7 @@ def _read_images_txt(path: Path, raw: _RawModel) -> None:
 
 def _read_points_txt(path: Path, raw: _RawModel) -> None:
     ids, xyzs, t_img, t_idx, t_owner = [], [], [], [], []
-    for lineno, line in _text_lines(path):
-        if not line or line.startswith("#"):
-            continue
-        tok = line.split()
+    for lineno, tok in _records(path):
         if len(tok) < 8 or (len(tok) - 8) % 2:
             raise InputError(
                 path, f"line {lineno}: expected POINT3D_ID X Y Z R G B ERROR TRACK[] as (IMAGE_ID, POINT2D_IDX)"
@@ -332,10 +334,7 @@ def _read_points_txt(path: Path, raw: _RawModel) -> None:
 
 
 def _read_rigs_txt(path: Path, raw: _RawModel) -> None:
-    for lineno, line in _text_lines(path):
-        if not line or line.startswith("#"):
-            continue
-        tok = line.split()
+    for lineno, tok in _records(path):
         if len(tok) < 2:
             raise InputError(path, f"line {lineno}: expected RIG_ID NUM_SENSORS ...")
         rid = _int(path, lineno, tok[0], "rig id")
@@ -365,10 +364,7 @@ def _read_rigs_txt(path: Path, raw: _RawModel) -> None:
 
 
 def _read_frames_txt(path: Path, raw: _RawModel) -> None:
-    for lineno, line in _text_lines(path):
-        if not line or line.startswith("#"):
-            continue
-        tok = line.split()
+    for lineno, tok in _records(path):
         if len(tok) < 10:
             raise InputError(path, f"line {lineno}: expected FRAME_ID RIG_ID QW QX QY QZ TX TY TZ NUM_DATA_IDS ...")
         fid = _int(path, lineno, tok[0], "frame id")
