@@ -303,6 +303,10 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
         world.close()
 
 
+#: set for the workers of ``--workers N``
+LOCAL_WORKERS_ENV = "POSESPLAT_LOCAL_WORKERS"
+
+
 def launch_workers(n: int, argv: Sequence[str]) -> int:
     """``refine-cameras ... --workers N``: the same command in N processes on this machine through
     torchrun's launcher (``torch.distributed.launcher``; each process sees WORLD_SIZE and joins
@@ -321,6 +325,7 @@ def launch_workers(n: int, argv: Sequence[str]) -> int:
     config = LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=int(n), run_id=f"posesplat-{uuid.uuid4().hex[:8]}",
                           rdzv_backend="c10d", rdzv_endpoint="localhost:0", max_restarts=0, monitor_interval=0.2,
                           start_method="spawn")
+    os.environ[LOCAL_WORKERS_ENV] = "1"  # the workers' inputs are this machine's: rank 0 alone says what is wrong
     try:
         elastic_launch(config, sys.executable)("-m", "posesplat.cli", *argv)
     except ChildFailedError as e:

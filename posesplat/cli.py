@@ -22,6 +22,7 @@ from typing import Optional, Sequence
 
 from .app import (
     DEMO_OVERRIDES,
+    LOCAL_WORKERS_ENV,
     check_out,
     checkpoint_path,
     demo_scene,
@@ -154,8 +155,23 @@ def main_refine(argv: Sequence[str]) -> int:
     except Exception as e:  # worded errors exit 2; anything else is a bug: show it
         if debug or not is_user_error(e):
             raise
-        print(f"refine-cameras: error: {e}", file=sys.stderr)
+        if _says_errors(e):
+            print(f"refine-cameras: error: {e}", file=sys.stderr)
+        if os.environ.get(LOCAL_WORKERS_ENV) == "1":
+            # the launcher stops the other workers with SIGTERM as soon as one fails: one that is
+            # exiting too then ends quietly, not in a native library's crash report
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
         return 2
+
+
+def _says_errors(e: BaseException) -> bool:
+    """Whether this process prints a run's error: under ``--workers`` (one machine, the same inputs
+    for all) only rank 0 does, but any worker says it lost the others; under torchrun every rank
+    does (another machine's inputs may fail where rank 0's do not)."""
+    from .distributed import WorkerLost
+
+    return (os.environ.get(LOCAL_WORKERS_ENV) != "1" or os.environ.get("RANK", "0") == "0"
+            or isinstance(e, WorkerLost))
 
 
 def _signal_status() -> int:

@@ -719,12 +719,18 @@ class Refiner:
 
     @torch.no_grad()
     def evaluate(self, refined: bool = True) -> dict:
-        """Loss and PSNR of every image at the working resolution (no training)."""
-        losses, psnrs = [], []
-        for i in range(len(self.scene)):
+        """Loss and PSNR of every image at the working resolution (no training). Data-parallel
+        workers each evaluate every size-th image and exchange the figures (every worker holds the
+        same state, so each image's figures are those any worker would compute)."""
+        done = {}
+        for i in range(self.world.rank, len(self.scene), self.world.size):
             _, target, img = self.render_view(i, 1, refined=refined)
-            losses.append(float(self._loss(img, target, self._weights(i, 1, target))))
-            psnrs.append(psnr(img.clamp(0, 1), target))
+            done[i] = (float(self._loss(img, target, self._weights(i, 1, target))), psnr(img.clamp(0, 1), target))
+        if self.world.size > 1:
+            for part in self.world.gather(done):
+                done.update(part)
+        losses = [done[i][0] for i in range(len(self.scene))]
+        psnrs = [done[i][1] for i in range(len(self.scene))]
         return {"loss": float(np.mean(losses)), "psnr": float(np.mean(psnrs)),
                 "per_image_psnr": psnrs}
 

@@ -188,3 +188,17 @@ def test_an_interrupted_two_worker_run_resumes_to_the_same_bytes(tmp_path, two_w
     assert done.returncode == 0, done.stderr[-2000:]
     for name in ("sparse/0/images.bin", "sparse/0/cameras.bin", "splats.ply"):
         assert (out / name).read_bytes() == (two_workers / name).read_bytes(), name
+
+
+@pytest.mark.parametrize("bad", [["--set", "splats.densify_until=50"], ["--set", "optim.stepz=3"]],
+                         ids=["out-of-range", "unknown-key"])
+def test_bad_input_under_two_workers_is_one_line(tmp_path, bad):
+    """Every worker refuses the same input; rank 0 alone says so, and the one the launcher then
+    stops ends without a native crash report (three tries: the stop races the exit)."""
+    for k in range(3):
+        r = subprocess.run(_cli("--demo", "--out", str(tmp_path / f"o{k}"), "--workers", "2", "--threads", "1", *bad),
+                           capture_output=True,
+                           text=True, env=_env(), timeout=120)
+        assert r.returncode == 2, r.stderr
+        assert len(r.stderr.splitlines()) == 1 and r.stderr.startswith("refine-cameras: error: "), r.stderr
+        assert not (tmp_path / f"o{k}").exists()
