@@ -145,6 +145,7 @@ class RerunLogger:
                 _warn(f"no Rerun viewer answers at {url}; not streaming live"
                       + (f" (the recording is still written to {self.save_path})" if self.save_path else ""))
         self._has_sinks = bool(sinks)
+        self.sink_kinds = [type(s).__name__ for s in sinks]  # which outputs it writes to (FileSink, GrpcSink)
         if sinks:
             self.rec.set_sinks(*sinks)
         else:

@@ -230,13 +230,14 @@ def test_live_connect(tmp_path, capsys, scene):
     url = server.serve_grpc(grpc_port=_free_port())
     host_port = url.split("://", 1)[1].split("/", 1)[0]  # HOST:PORT is taken as rerun+http://HOST:PORT/proxy
     with viz.RerunLogger(scene, cfg, save_path=tmp_path / "a.rrd", live=["connect", host_port]) as lg:
-        assert lg._has_sinks
+        assert lg.sink_kinds == ["FileSink", "GrpcSink"]
     assert "/world/points" in read_rrd(tmp_path / "a.rrd")
-    # nothing listening: a one-line warning, the file is still written, no stall
+    # nothing listening: a one-line warning, the file is still written, and no gRPC sink (one to a
+    # dead address would stall the run 5 s at its start and end)
     dead = f"rerun+http://127.0.0.1:{_free_port()}/proxy"
     lg = viz.RerunLogger(scene, cfg, save_path=tmp_path / "b.rrd", live=["connect", dead])
     lg.close()
-    assert lg.time_s < 3
+    assert lg.sink_kinds == ["FileSink"]
     assert dead in capsys.readouterr().err
     assert "/world/points" in read_rrd(tmp_path / "b.rrd")
 
