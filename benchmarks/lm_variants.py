@@ -82,7 +82,8 @@ def main(argv=None) -> int:
             r.cams.load_state_dict(state)
             r.cfg = dataclasses.replace(cfg, cameras=dataclasses.replace(cfg.cameras, **changes))
             t0 = time.perf_counter()
-            (r.lm_cameras if changes.get("lm_intrinsics") else r.lm_poses)()
+            lm = r.stage("pose LM")
+            (lm.cameras if changes.get("lm_intrinsics") else lm.poses)(r)
             score(name, {"lm_s": time.perf_counter() - t0})
         raise Done
 

@@ -98,16 +98,18 @@ def instrument(timer: PhaseTimer) -> None:
 
     import torch
 
-    from posesplat import densify, gaussians, refiner, scene, tracks, viz
+    from posesplat import densify, gaussians, refiner, scene, stages, tracks, viz
 
     render = importlib.import_module("posesplat.render")  # the package exports the function of that name
 
     R = refiner.Refiner
-    for attr, name in (("train_step", "steps"), ("render_view", "render"), ("_loss", "loss"),
-                       ("_densify", "densify"), ("restart_splats", "restarts"), ("evaluate", "evaluate"),
-                       ("polish_cameras", "camera_polish"), ("lm_poses", "camera_lm"), ("lm_cameras", "camera_lm"), ("_initial_adjustment", "initial_ba"),
-                       ("adjust_to_tracks", "final_ba"), ("fit_splats", "final_ba_splats")):
+    for attr, name in (("train_step", "steps"), ("render_view", "render"), ("loss", "loss"),
+                       ("_densify", "densify"), ("restart_splats", "restarts"), ("evaluate", "evaluate")):
         timer.wrap(R, attr, name)
+    for cls, attr, name in ((stages.CameraPolish, "run_at", "camera_polish"), (stages.CameraLM, "run", "camera_lm"),
+                            (stages.InitialAdjustment, "run", "initial_ba"), (stages.FinalAdjustment, "adjust", "final_ba"),
+                            (stages.SplatRefit, "fit", "final_ba_splats")):
+        timer.wrap(cls, attr, name)
     timer.wrap(tracks.TrackTerm, "cost", "track_term")
     timer.wrap(densify.Densifier, "update", "densify")
     timer.wrap(torch.Tensor, "backward", "backward")

@@ -4,11 +4,13 @@ Data flows one way: Scene (images, input cameras) -> Refiner (splats, camera par
 optimisers) -> per step: camera parameters -> viewmat, K -> render -> loss -> backward -> step ->
 densify -> log -> RefineResult (refined cameras in the input's frame and scale, splats, report).
 
-Over 500 lines, and knowingly: the stages before and after the steps (the keypoint stage and the
-initial adjustment, the camera polish, the pose LM, the final adjustment and its splat re-fit) are
-still methods here, sharing the refiner's state, rather than stage objects of their own
-(docs/architecture.md lists them in order). The densification strategies (densify.py), the
-kernels (render.py), the LM solver (lm.py) and the tracks (tracks.py) are outside.
+The stages before and after the steps (the keypoint stage and the initial adjustment, the camera
+polish, the pose LM, the final adjustment and the splat re-fit) are objects in stages.py, run in
+``Refiner.stages``' order on the primitives here (render_view, target_image, loss_weights, loss,
+train_step, check_stop). Over 500 lines, and knowingly: the loop, those primitives, the checkpoint
+state (state_dict / load_state_dict: everything a resumed run needs, bit for bit) and the result
+with its report (finish) share one state. The densification strategies (densify.py), the kernels
+(render.py), the LM solver (lm.py) and the tracks (tracks.py) are outside.
 """
 
 from __future__ import annotations
@@ -33,8 +35,6 @@ from .gauge import camera_similarity
 from .gaussians import Splats, active_sh_degree
 from .geometry import apply_sim3, camera_centres, quat_mul, rotmat_to_quat
 from .io import image_pose, pinhole_intrinsics
-from .keypoints import KeypointOptions, refine_keypoints
-from .lm import block_levenberg_marquardt, levenberg_marquardt
 from .metrics import (
     psnr,
     reprojection_errors,
@@ -42,18 +42,13 @@ from .metrics import (
     scene_scale,
     with_cameras,
 )
-from .render import render, render_jvp, set_num_threads
+from .render import render, set_num_threads
 from .scene import Scene, points3d
 from .ssim import WINDOW as _SSIM_WINDOW
 from .ssim import ssim_map
+from .stages import CameraPolish, InitialAdjustment, after_the_steps
 from .tracks import (
     TrackTerm,
-    adjust_everything,
-    adjust_to_tracks,
-    focal_lengths,
-    lone_camera_ids,
-    principal_points,
-    principal_points_from_tracks,
     retriangulated,
 )
 
@@ -128,8 +123,10 @@ class Refiner:
         threads = cfg.optim.threads or os.cpu_count() or 1
         set_num_threads(threads)
         torch.set_num_threads(1)  # torch's ops here are small; its threads would only compete
+        self.polish = CameraPolish()  # every cameras.polish_every steps, and once after the last
+        self.stages = after_the_steps(self.polish)  # posesplat.stages: in this order once the steps end
         t_ba = time.perf_counter()
-        self.initial_ba_report = self._initial_adjustment()
+        InitialAdjustment().run(self)  # sets initial_ba_report and keypoints_s
         self.initial_ba_s = time.perf_counter() - t_ba
         xyz, rgb = points3d(scene)
         self.seed_points = (xyz, rgb)  # [P,3] each: what the splats start from (and restart from)
@@ -205,93 +202,8 @@ class Refiner:
         self.polish_s = 0.0  # seconds in camera-only polish epochs
         self.lm_s = 0.0  # seconds in the final Levenberg-Marquardt pose steps
         self.lm_costs: list[tuple[float, float]] = []  # per image: mean Huber loss before, after
-        self.ba_report: Optional[dict] = None  # what cameras.final_ba did (adjust_to_tracks)
+        self.ba_report: Optional[dict] = None  # what cameras.final_ba did (stages.FinalAdjustment)
         self.ba_s = self.ba_splats_s = 0.0  # seconds in it and in the splat-only steps after it
-
-    def _initial_adjustment(self) -> Optional[dict]:
-        """``cameras.keypoints`` and ``cameras.initial_ba``: the scene adopts its model with the
-        keypoints aligned photometrically (:func:`posesplat.keypoints.refine_keypoints`), then
-        bundle-adjusted with every intrinsic free (:func:`posesplat.tracks.adjust_everything`);
-        returns what they did (None: neither asked)."""
-        c, scene = self.cfg.cameras, self.scene
-        self.keypoints_s = 0.0
-        if not c.any_refined:
-            return None
-        rec = scene.reconstruction
-        ka = moved = None
-        if c.keypoints != "none" and len(rec.points3D) > 0:
-            t0 = time.perf_counter()
-            opts = KeypointOptions(patch_radius=c.keypoint_patch_radius, max_shift_px=c.keypoint_max_shift,
-                                   min_ncc=c.keypoint_min_ncc)
-            moved, ka = refine_keypoints(rec, scene.read_photo, opts)
-            self.keypoints_s = time.perf_counter() - t0  # in the report's time_s, with the other timings
-        if c.initial_ba == "none":
-            if ka is None:
-                return None
-            scene.adopt(moved)
-            return {"mode": "none", "keypoints": dict(ka, adopted=True)}
-        out, report = self._bundle_adjust_first(rec)
-        if ka is not None:
-            # the aligned keypoints stay only where the adjustment fits them better than SfM's: where
-            # the photos' patches are not views of one surface (the demo's overlapping blobs, whose
-            # parallax no planar warp follows) the alignment moves them by ~1 px and the fit worsens
-            out_ka, report_ka = self._bundle_adjust_first(moved)
-            after = lambda r: r.get("reprojection_px", {}).get("after", math.inf)
-            adopted = out_ka is not None and after(report_ka) < after(report)
-            ka.update(adopted=adopted, reprojection_px_without=after(report), reprojection_px_with=after(report_ka))
-            if adopted:
-                out, report = out_ka, report_ka
-            report = dict(report, keypoints=ka)
-        if out is not None:
-            scene.adopt(out)
-        return report
-
-    def _bundle_adjust_first(self, rec) -> tuple[Optional[object], dict]:
-        """``cameras.initial_ba`` on ``rec``: the model bundle-adjusted (None where skipped) and what
-        the adjustment did."""
-        c, scene = self.cfg.cameras, self.scene
-        lone = lone_camera_ids(rec)
-        lone_set = set(lone)
-        lone_images = sum(1 for iid in rec.reg_image_ids() if int(rec.image(iid).camera_id) in lone_set)
-        if lone_images > 0.5 * rec.num_reg_images():
-            return None, {"mode": c.initial_ba, "skipped": "most images have a camera of their own"}
-        if len(rec.points3D) == 0:
-            return None, {"mode": c.initial_ba, "skipped": "no points"}
-        names = {im.name: im.image_id for im in scene.images}
-        fixed_images = [names[n] for n in c.fixed_images if n in names]
-        fixed_cameras = sorted(lone_set | {int(cid) for cid in c.fixed_cameras})
-
-        def adjust(model):
-            return adjust_everything(model, poses=c.poses, focal=c.focal, principal_point=c.principal_point,
-                                     constant_images=fixed_images, constant_cameras=fixed_cameras)
-
-        def finite(model) -> bool:
-            return all(np.isfinite(image_pose(model, iid)).all() for iid in model.reg_image_ids()) and \
-                all(np.isfinite(model.camera(cid).params).all() for cid in model.cameras)
-
-        out = adjust(rec)
-        if not finite(out):
-            return None, {"mode": c.initial_ba, "skipped": "the adjustment gave non-finite cameras"}
-        # once more from points triangulated under the adjusted cameras: from the input's points
-        # (triangulated from wrong cameras) the first can stop in a local minimum (fox seed 2: the
-        # distortion at 0.004 instead of 0.056, the principal point 22 px off; the second reaches
-        # the others' 2.1 px) or leave a point behind a camera; where it is not better, the first stays
-        rounds = [reprojection_errors(out)["mean"]]
-        again = adjust(retriangulated(out))
-        if finite(again):
-            rounds.append(reprojection_errors(again)["mean"])
-            if rounds[1] <= rounds[0]:
-                out = again
-        ids = [im.image_id for im in scene.images]
-        R0 = torch.from_numpy(np.stack([image_pose(rec, i)[:3, :3] for i in ids]))
-        R1 = torch.from_numpy(np.stack([image_pose(out, i)[:3, :3] for i in ids]))
-        moved = rotation_angle_deg(R1 @ R0.transpose(1, 2))
-        return out, {"mode": c.initial_ba, "held_cameras": fixed_cameras,
-                     "reprojection_px": {"before": reprojection_errors(rec)["mean"], "after": min(rounds), "rounds": rounds},
-                     "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
-                     "cameras": {str(cid): {"before": [float(v) for v in rec.camera(cid).params],
-                                            "after": [float(v) for v in out.camera(cid).params]}
-                                 for cid in sorted(out.cameras)}}
 
     def _restart_points(self) -> tuple[torch.Tensor, torch.Tensor]:
         """[P,3] points and [P,3] colours a restart seeds from (``splats.restart_points``)."""
@@ -303,7 +215,7 @@ class Refiner:
             return self.seed_points
         return points3d(rec)
 
-    def _undistort_to(self, K: Optional[Mapping[int, Sequence[float]]]) -> None:
+    def undistort_to(self, K: Optional[Mapping[int, Sequence[float]]]) -> None:
         """The photos undistorted to the intrinsics ``K`` (camera id -> full-resolution fx, fy, cx,
         cy), or to the model's where None; the loss's cached pixel weights follow."""
         changed = False
@@ -316,7 +228,7 @@ class Refiner:
         """With ``data.reundistort``, the photos undistorted afresh about the current intrinsics."""
         if self.cfg.data.reundistort:
             K = self.cams.camera_intrinsics().detach()
-            self._undistort_to({cid: K[k].tolist() for k, cid in enumerate(sorted(self.scene.cameras))})
+            self.undistort_to({cid: K[k].tolist() for k, cid in enumerate(sorted(self.scene.cameras))})
 
     def _seed_splats(self, xyz: Optional[torch.Tensor] = None, rgb: Optional[torch.Tensor] = None) -> Splats:
         s = self.cfg.splats
@@ -343,7 +255,7 @@ class Refiner:
         return torch.optim.Adam(groups, eps=1e-15)
 
     # --- one view ----------------------------------------------------------------------------
-    def _target(self, index: int, factor: int) -> torch.Tensor:
+    def target_image(self, index: int, factor: int) -> torch.Tensor:
         if factor == 1:
             return self.scene.image(index)
         level = _pyramid_level(factor)
@@ -356,7 +268,7 @@ class Refiner:
 
     def render_view(self, index: int, factor: int = 1, *, refined: bool = True, sh_degree=None):
         """(render output, target image, rendered colour) of image ``index`` at a pyramid factor."""
-        target = self._target(index, factor)
+        target = self.target_image(index, factor)
         h, w = target.shape[:2]
         if refined:
             V, K = self.cams(index, size=(w, h))
@@ -371,7 +283,7 @@ class Refiner:
             img = img @ E[:, :3].T + E[:, 3]
         return out, target, img
 
-    def _weights(self, index: int, factor: int, target: torch.Tensor):
+    def loss_weights(self, index: int, factor: int, target: torch.Tensor):
         """(L1, SSIM) pixel weights [h,w,1] of image ``index``'s ``target`` [h,w,3] at a pyramid
         factor, or None where its camera is not undistorted: 0 where the undistorted photo is
         (partly) filled from outside the photo (its black margin), and for SSIM also where its
@@ -396,8 +308,8 @@ class Refiner:
             self._weight_cache[key] = (valid[0].permute(1, 2, 0), inner[0].permute(1, 2, 0))
         return self._weight_cache[key]
 
-    def _loss(self, img: torch.Tensor, target: torch.Tensor, weights=None) -> torch.Tensor:
-        """The photometric loss of a render [H,W,3] against its target; ``weights`` as :meth:`_weights`."""
+    def loss(self, img: torch.Tensor, target: torch.Tensor, weights=None) -> torch.Tensor:
+        """The photometric loss of a render [H,W,3] against its target; ``weights`` as :meth:`loss_weights`."""
         o = self.cfg.optim
         diff = (img - target).abs()
         loss = o.l1_weight * (diff.mean() if weights is None else _weighted_mean(diff, weights[0]))
@@ -406,7 +318,7 @@ class Refiner:
         return loss
 
     # --- the loop ----------------------------------------------------------------------------
-    def _set_lrs(self, step: int) -> None:
+    def set_lrs(self, step: int) -> None:
         steps = self.cfg.optim.steps
         frac = step / max(1, steps - 1)
         for g, lr in zip(self.opt.param_groups, self.base_lrs):
@@ -419,7 +331,7 @@ class Refiner:
             for g, lr in zip(self.cam_opt.param_groups, self.cam_base_lrs):
                 g["lr"] = lr * decay
 
-    def _finite_grads(self) -> bool:
+    def finite_grads(self) -> bool:
         params = list(self.splats.parameters()) + list(self.cams.parameters()) + [self.background]
         if self.exposure is not None:
             params.append(self.exposure)
@@ -431,7 +343,7 @@ class Refiner:
         ps = [*self.splats.parameters(), self.background, *self.cams.parameters()]
         return ps + ([self.exposure] if self.exposure is not None else [])
 
-    def _zero_grad(self) -> None:
+    def zero_grad(self) -> None:
         self.opt.zero_grad(set_to_none=True)
         if self.cam_opt is not None:
             self.cam_opt.zero_grad(set_to_none=True)
@@ -443,9 +355,9 @@ class Refiner:
         cfg = self.cfg
         factor = cfg.optim.pyramid_factor(step)
         degree = active_sh_degree(step, cfg.splats.sh_every, cfg.splats.sh_degree)
-        self._set_lrs(step)
+        self.set_lrs(step)
         out, target, img = self.render_view(index, factor, sh_degree=degree)
-        loss = self._loss(img, target, self._weights(index, factor, target))
+        loss = self.loss(img, target, self.loss_weights(index, factor, target))
         if self.track_term is not None and not splats_only:
             row = self.cams.camera_index[index]
             loss = loss + cfg.cameras.track_weight * self.track_term.cost(
@@ -453,19 +365,19 @@ class Refiner:
         extra = self.densifier.loss_term(self.splats)
         if extra is not None:
             loss = loss + extra
-        self._zero_grad()
+        self.zero_grad()
         loss.backward()
         self.world.mean_grads(self._trained_parameters())
         info = {"step": step, "image": index, "loss": float(loss.detach()), "factor": factor, "sh_degree": degree}
-        if not (math.isfinite(info["loss"]) and self._finite_grads()):
-            self._reject(step, index, "non-finite loss or gradient")
-            self._zero_grad()
+        if not (math.isfinite(info["loss"]) and self.finite_grads()):
+            self.reject(step, index, "non-finite loss or gradient")
+            self.zero_grad()
             info["skipped"] = True
             return info
         self.densifier.after_backward(self.splats, out, (target.shape[1], target.shape[0]))
         self.opt.step()
         if not splats_only and self.cam_opt is not None and step >= cfg.cameras.warmup:
-            if not self._step_cameras(self.cam_opt, step):
+            if not self.step_cameras(self.cam_opt, step):
                 info["skipped"] = True
         if self.exposure is not None:
             self.exp_opt.step()
@@ -476,7 +388,7 @@ class Refiner:
         info["gaussians"] = len(self.splats)
         return info
 
-    def _step_cameras(self, opt: torch.optim.Optimizer, step: int) -> bool:
+    def step_cameras(self, opt: torch.optim.Optimizer, step: int) -> bool:
         """One camera optimiser step; images it throws behind the scene are put back (False). The
         intrinsics of cameras seen by one image hold still while ``_lone_held``."""
         before = self.cams.pose_delta.detach().clone()
@@ -493,12 +405,12 @@ class Refiner:
         with torch.no_grad():
             for p, value in held:
                 p[mask] = value
-        behind = self._behind_the_scene()
+        behind = self.behind_the_scene()
         if not behind.any():
             return True
         with torch.no_grad():
             self.cams.pose_delta[behind] = before[behind]
-        self._reject(step, int(behind.nonzero()[0]), "camera driven behind the scene")
+        self.reject(step, int(behind.nonzero()[0]), "camera driven behind the scene")
         return False
 
     def _intrinsics_held(self, step: int) -> torch.Tensor:
@@ -516,176 +428,7 @@ class Refiner:
         start = max([0] + [r for r in self.restart_steps if r <= step])
         return step - start < self.cfg.cameras.lone_camera_warmup
 
-    def _polish_due(self, step: int) -> bool:
-        c = self.cfg.cameras
-        if self.cam_opt is None or not c.polish_every or step <= c.warmup:
-            return False
-        return step == self.cfg.optim.steps or (step - c.warmup) % c.polish_every == 0
-
-    def polish_cameras(self, step: int) -> None:
-        """``cameras.polish_epochs`` epochs of camera-only steps (every image once an epoch) with
-        the splats, background and exposure held, at the pyramid level and SH degree of ``step``.
-
-        Joint steps let the splats absorb part of each camera's error at every visit; here the
-        cameras move to the optimum of the splats as they are. A fresh Adam each time (nothing to
-        checkpoint), its rates from the schedule at ``step``, decaying 10x over the epochs."""
-        c, o = self.cfg.cameras, self.cfg.optim
-        t0 = time.perf_counter()
-        self._set_lrs(min(step, o.steps - 1))
-        factor = o.pyramid_factor(min(step, o.steps - 1))
-        degree = active_sh_degree(step, self.cfg.splats.sh_every, self.cfg.splats.sh_degree)
-        groups = [{"params": g["params"], "lr": g["lr"], "betas": g["betas"], "name": g["name"]}
-                  for g in self.cam_opt.param_groups if c.polish_intrinsics or g["name"] == "pose"]
-        if not groups:
-            return
-        opt = torch.optim.Adam(groups)
-        base = [g["lr"] for g in opt.param_groups]
-        held = [p for p in [*self.splats.parameters(), self.background] if p.requires_grad]
-        for p in held:
-            p.requires_grad_(False)
-        try:
-            n = len(self.scene)
-            for epoch in range(c.polish_epochs):
-                for g, lr in zip(opt.param_groups, base):
-                    g["lr"] = lr * 0.1 ** (epoch / max(1, c.polish_epochs - 1))
-                for index in torch.randperm(n, generator=self.gen).tolist():
-                    _, target, img = self.render_view(index, factor, sh_degree=degree)
-                    loss = self._loss(img, target, self._weights(index, factor, target))
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    if not (math.isfinite(float(loss.detach())) and self._finite_grads()):
-                        self._reject(step, index, "non-finite loss or gradient (camera polish)")
-                        continue
-                    self._step_cameras(opt, step)
-        finally:
-            for p in held:
-                p.requires_grad_(True)
-            self._zero_grad()
-        self.polish_s += time.perf_counter() - t0
-
-    @torch.no_grad()
-    def lm_poses(self) -> None:
-        """``cameras.lm_iterations`` Levenberg-Marquardt iterations on every free image's pose
-        (:func:`posesplat.lm.levenberg_marquardt`), the splats, background, exposure and
-        intrinsics held, at the working resolution. A pose the step would throw behind the scene
-        (as :meth:`_behind_the_scene` tells) is a rejected step. Data-parallel ranks take every
-        size-th image each (the images are independent here) and then exchange the poses."""
-        t0 = time.perf_counter()
-        cams, world = self.cams, self.world
-        done: dict[int, tuple] = {}
-        for index in range(world.rank, len(self.scene), world.size):
-            if not bool(cams.pose_free[index, 0]):
-                continue
-            x0 = cams.pose_delta[index].detach().clone()
-            target = self._target(index, 1)
-            weights = self._weights(index, 1, target)
-
-            def residual(x: torch.Tensor):
-                cams.pose_delta[index] = x
-                return self._camera_residual(index, target, weights)
-
-            def jacobian(x: torch.Tensor) -> torch.Tensor:
-                cams.pose_delta[index] = x
-                return self._pose_jacobian(index, target, weights)
-
-            self._check_stop("in the pose LM")
-            exact = self.cfg.cameras.lm_jacobian == "exact"
-            x, before, after = levenberg_marquardt(residual, x0, iterations=self.cfg.cameras.lm_iterations,
-                                                   jacobian=jacobian if exact else None)
-            cams.pose_delta[index] = x
-            done[index] = (x, before, after)
-            if self.on_phase is not None:
-                self.on_phase("poses (LM)", index + 1, len(self.scene))
-        if world.size > 1:
-            for part in world.gather(done):
-                done.update(part)
-            for index, (x, _, _) in done.items():
-                cams.pose_delta[index] = x
-        self.lm_costs = [done[i][1:] for i in sorted(done)]
-        self.lm_s += time.perf_counter() - t0
-
-    @torch.no_grad()
-    def lm_cameras(self) -> None:
-        """``cameras.lm_iterations`` Levenberg-Marquardt iterations on every image's pose and
-        every camera's focal lengths and principal point together
-        (:func:`posesplat.lm.block_levenberg_marquardt`: the poses eliminated per image, the shared
-        intrinsics solved, exact Jacobians from :func:`posesplat.render_jvp`), the splats,
-        background and exposure held, at the working resolution. Cameras that one image alone
-        sees, held cameras and groups switched off (``cameras.focal``, ``cameras.principal_point``)
-        keep their intrinsics."""
-        t0 = time.perf_counter()
-        cams, c = self.cams, self.cfg.cameras
-        n = len(self.scene)
-        group_of = [int(g) for g in cams.camera_index.tolist()]
-        G = cams.num_cameras
-        active = torch.zeros(G, 4, dtype=torch.bool)
-        free = (cams.intr_free[:, 0] > 0) & ~self.lone_cameras
-        active[:, 0] = free & c.focal
-        active[:, 1] = free & c.focal & ~cams.tie_focal
-        active[:, 2:] = (free & c.principal_point)[:, None]
-        targets = [self._target(i, 1) for i in range(n)]
-        weights = [self._weights(i, 1, targets[i]) for i in range(n)]
-
-        def put(i: int, x: torch.Tensor, y: torch.Tensor) -> None:
-            g = group_of[i]
-            cams.pose_delta[i] = x
-            cams.log_focal_delta[g] = y[:2]
-            cams.pp_delta[g] = y[2:]
-
-        def residual(i: int, x: torch.Tensor, y: torch.Tensor):
-            put(i, x, y)
-            return self._camera_residual(i, targets[i], weights[i])
-
-        def jacobian(i: int, x: torch.Tensor, y: torch.Tensor):
-            put(i, x, y)
-            J = self._camera_jacobian(i, targets[i], weights[i], intrinsics=True)  # [M, 10]
-            return J[:, :6], J[:, 6:]
-
-        self._check_stop("in the camera LM")
-        x0 = cams.pose_delta.detach().clone()
-        y0 = torch.cat([cams.log_focal_delta.detach(), cams.pp_delta.detach()], 1)
-        x, y, before, after = block_levenberg_marquardt(group_of, x0, y0, residual, jacobian, y_active=active,
-                                                        iterations=c.lm_iterations)
-        cams.pose_delta.copy_(x)
-        cams.log_focal_delta.copy_(y[:, :2])
-        cams.pp_delta.copy_(y[:, 2:])
-        self.lm_costs = [(before, after)]
-        self.lm_s += time.perf_counter() - t0
-
-    def _camera_residual(self, index: int, target: torch.Tensor, weights) -> Optional[torch.Tensor]:
-        """[h*w*3] (render_view's colour - target, weighted) of image ``index`` at its current camera,
-        or None where that camera is thrown behind the scene (only this image moved: tested alone)."""
-        if bool(self._behind_the_scene(index)[0]):
-            return None
-        _, _, img = self.render_view(index, 1)
-        r = img - target
-        return (r if weights is None else r * weights[0]).reshape(-1)
-
-    def _pose_jacobian(self, index: int, target: torch.Tensor, weights) -> torch.Tensor:
-        """[h*w*3, 6] d (render_view's colour - target, weighted) / d pose_delta[index]."""
-        return self._camera_jacobian(index, target, weights)
-
-    def _camera_jacobian(self, index: int, target: torch.Tensor, weights, intrinsics: bool = False) -> torch.Tensor:
-        """[h*w*3, 6] d (render_view's colour - target, weighted) / d pose_delta[index] (and with
-        ``intrinsics`` [h*w*3, 10]: then d / d its camera's log_focal_delta (2) and pp_delta (2)),
-        from one forward-mode render at the size of ``target``."""
-        h, w = target.shape[:2]
-        V, K = self.cams(index, size=(w, h))
-        dV = self.cams.viewmat_jacobian(index)
-        dK = None
-        if intrinsics:
-            dV = torch.cat([dV, torch.zeros(4, 4, 4, dtype=dV.dtype)])
-            dK = torch.cat([torch.zeros(6, 4, dtype=torch.float64), self.cams.intrinsics_jacobian(index, (w, h))]).float()
-        _, d = render_jvp(*self.splats.render_args(), V.float().contiguous(), K.float().contiguous(), w, h,
-                          self.background, viewmat_tangents=dV.float(), intrinsics_tangents=dK,
-                          sh_degree=self.splats.sh_degree, antialiased=self.cfg.splats.antialiased)  # [D,h,w,3]
-        if self.exposure is not None:
-            d = d @ (self.exposure[index] + torch.eye(3, 4))[:, :3].T
-        if weights is not None:
-            d = d * weights[0]
-        return d.reshape(d.shape[0], -1).T
-
-    def _reject(self, step: int, index: int, why: str) -> None:
+    def reject(self, step: int, index: int, why: str) -> None:
         """Record a rejected step; many in a short while stop the run with a diagnosis."""
         name = self.scene.images[index].name
         self.skipped.append({"step": step, "image": name, "why": why})
@@ -694,7 +437,7 @@ class Refiner:
             raise NumericalError(f"{why} at step {step} on image {name} (10 of the last 20 steps rejected)")
 
     @torch.no_grad()
-    def _behind_the_scene(self, index: Optional[int] = None) -> torch.Tensor:
+    def behind_the_scene(self, index: Optional[int] = None) -> torch.Tensor:
         """[N] bool (or [1] for image ``index`` alone): images whose camera now sees less than half
         the share of the sparse points in front of it that its input camera saw (a pose step threw
         it through or behind the scene)."""
@@ -725,7 +468,7 @@ class Refiner:
         done = {}
         for i in range(self.world.rank, len(self.scene), self.world.size):
             _, target, img = self.render_view(i, 1, refined=refined)
-            done[i] = (float(self._loss(img, target, self._weights(i, 1, target))), psnr(img.clamp(0, 1), target))
+            done[i] = (float(self.loss(img, target, self.loss_weights(i, 1, target))), psnr(img.clamp(0, 1), target))
         if self.world.size > 1:
             for part in self.world.gather(done):
                 done.update(part)
@@ -755,8 +498,8 @@ class Refiner:
             if step in self.restart_steps:  # at the step's start: a checkpoint of step S resumes before it
                 self.reundistort()
                 self.restart_splats()
-            if self._polish_due(step):
-                self.polish_cameras(step)
+            if self.polish.due_at(self, step):
+                self.polish.run_at(self, step)
             picks = []
             for _ in range(self.world.size):  # one image per rank, the same draws on every rank
                 if not self.order:
@@ -784,33 +527,26 @@ class Refiner:
         # --resume does them again from there)
         self._end_state = copy.deepcopy(self.state_dict()) if checkpoint is not None else None
         self._checkpoint = checkpoint
-        self._check_stop("after the steps")
+        self.check_stop("after the steps")
         if self.warmup_eval is None:
             self.warmup_eval = self.evaluate(refined=False)
-        if self._polish_due(self.step):
-            self.polish_cameras(self.step)
-            self.elapsed = time.perf_counter() - t0
-        ba_poses, ba_focal = self._final_ba_moves()
-        if cfg.cameras.lm_iterations and cfg.cameras.poses and self.step >= cfg.cameras.warmup and not ba_poses:
-            if cfg.cameras.lm_intrinsics:
-                self.lm_cameras()
-            else:
-                self.lm_poses()
-            self.elapsed = time.perf_counter() - t0
-        self._check_stop("after the pose LM")
-        if ba_poses or ba_focal:
-            t_ba = time.perf_counter()
-            self.adjust_to_tracks(poses=ba_poses, focal=ba_focal)
-            self.ba_s += time.perf_counter() - t_ba
-            self._check_stop("in the final adjustment")
-            if "skipped" not in self.ba_report:
-                self.reundistort()
-                self.fit_splats(cfg.cameras.final_ba_splat_steps)
-            self.elapsed = time.perf_counter() - t0
-        self._check_stop("after the final adjustment")
+        for stage in self.stages:
+            if stage.due(self):
+                stage.run(self)
+                self.elapsed = time.perf_counter() - t0
+            if stage.stop_after:
+                self.check_stop(stage.stop_after)
         return self.finish(self.elapsed)
 
-    def _final_ba_moves(self) -> tuple[bool, bool]:
+    def stage(self, name: str):
+        """The stage of ``Refiner.stages`` called ``name`` (``posesplat.stages``: "camera polish",
+        "pose LM", "final adjustment", "splat re-fit"), e.g. to wrap one of its methods."""
+        for st in self.stages:
+            if st.name == name:
+                return st
+        raise KeyError(f"no stage {name!r}; the stages: {[st.name for st in self.stages]}")
+
+    def final_ba_moves(self) -> tuple[bool, bool]:
         """(poses, focal lengths) that ``cameras.final_ba`` re-adjusts to the tracks in this run."""
         c = self.cfg.cameras
         if c.final_ba == "none" or self.cam_opt is None or self.step < c.warmup or self.mostly_lone:
@@ -818,91 +554,6 @@ class Refiner:
         poses = c.poses and bool(self.cams.pose_free.any())
         focal = c.final_ba in ("poses+focal", "all") and c.focal and bool(self.cams.intr_free.any())
         return poses, focal
-
-    @torch.no_grad()
-    def adjust_to_tracks(self, poses: bool = True, focal: bool = True) -> None:
-        """The current cameras re-adjusted to the model's tracks (``posesplat.tracks.adjust_to_tracks``:
-        points triangulated from these cameras, principal points and distortion held, fixed images
-        and cameras held; with ``focal``, a camera one image alone sees takes its principal point
-        from the tracks where they pin it, ``cameras.lone_pp_from_tracks``), then moved by the
-        similarity that maps their centres back onto the current ones, so the splats' frame stays;
-        records ``self.ba_report``."""
-        cams = self.cams
-        rec = with_cameras(self.scene.reconstruction, viewmats=cams.export_viewmats(),
-                           intrinsics=cams.export_intrinsics())
-        fixed_images = [iid for k, iid in enumerate(cams.image_ids) if not bool(cams.pose_free[k, 0])]
-        fixed_cameras = [cid for k, cid in enumerate(cams.camera_ids) if not bool(cams.intr_free[k, 0])]
-        start = retriangulated(rec)
-        self.ba_report = {"mode": self.cfg.cameras.final_ba, "poses": poses, "focal": focal,
-                          "points": len(start.points3D)}
-        if not start.points3D:  # no track seen by two images from apart: nothing to adjust to
-            self.ba_report.update(poses=False, focal=False, skipped="no tracks")
-            return
-        free_pp = self.cfg.cameras.final_ba == "all" and self.cfg.cameras.principal_point
-        if free_pp:  # every shared camera's principal point too; lone ones follow lone_pp_from_tracks
-            fixed_cameras = sorted(set(fixed_cameras) | {cid for k, cid in enumerate(cams.camera_ids)
-                                                         if bool(self.lone_cameras[k])})
-        out = adjust_to_tracks(start, poses=poses, focal=focal, principal_point=free_pp, constant_images=fixed_images,
-                               constant_cameras=fixed_cameras, triangulated=True)
-        lone, limit, std = (self._lone_pp_cameras() if focal else []), self.cfg.cameras.lone_pp_from_tracks, {}
-        if lone:
-            out, std = principal_points_from_tracks(out, lone, limit, poses=poses, focal=focal,
-                                                    constant_images=fixed_images)
-        pinned = torch.tensor([std.get(cid, math.inf) <= limit or (free_pp and not bool(self.lone_cameras[k]))
-                               for k, cid in enumerate(cams.camera_ids)])
-        V0 = cams.viewmats()
-        V = torch.stack([torch.from_numpy(image_pose(out, iid)) for iid in cams.image_ids])
-        f = focal_lengths(out, cams.camera_ids)
-        pp = principal_points(out, cams.camera_ids)
-        if not (bool(torch.isfinite(V).all()) and bool(torch.isfinite(f).all()) and bool((f > 0).all())
-                and bool(torch.isfinite(pp).all())):
-            self.ba_report.update(poses=False, focal=False, skipped="the adjustment gave non-finite cameras")
-            return
-        if not fixed_images:  # else those images hold the frame already
-            sim = camera_similarity(V, V0)  # umeyama on the centres (2 images: their axes too)
-            V = apply_sim3(V, float(sim.scale), torch.as_tensor(sim.rotation), torch.as_tensor(sim.translation))
-        K0 = cams.camera_intrinsics()
-        if poses:
-            cams.set_viewmats(V)
-        if focal:
-            cams.set_focal(f)
-        if bool(pinned.any()):
-            cams.set_principal_point(pp, pinned)
-        moved = rotation_angle_deg(cams.viewmats()[:, :3, :3] @ V0[:, :3, :3].transpose(1, 2))
-        if lone:
-            pp_moved = torch.linalg.norm(cams.camera_intrinsics()[:, 2:] - K0[:, 2:], dim=1)
-            self.ba_report["lone_principal_points"] = {
-                str(cid): {"std_px": std[cid] if math.isfinite(std[cid]) else None, "from_tracks": std[cid] <= limit,
-                           "moved_px": float(pp_moved[cams.camera_ids.index(cid)])} for cid in lone}
-        self.ba_report.update({
-            "reprojection_px": {"before": reprojection_errors(start)["mean"], "after": reprojection_errors(out)["mean"]},
-            "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
-            "focal_moved_pct": [float(v) for v in (100 * (cams.camera_intrinsics()[:, :2] / K0[:, :2] - 1)).abs().amax(1)],
-        })
-
-    def _lone_pp_cameras(self) -> list[int]:
-        """Ids of the cameras one image alone sees whose principal point the final adjustment may
-        take from the tracks (``cameras.lone_pp_from_tracks``): refined and not held."""
-        c, cams = self.cfg.cameras, self.cams
-        if c.lone_pp_from_tracks <= 0 or not c.principal_point or not cams.pp_delta.requires_grad:
-            return []
-        return [cid for k, cid in enumerate(cams.camera_ids)
-                if bool(self.lone_cameras[k]) and bool(cams.intr_free[k, 0])]
-
-    def fit_splats(self, steps: int) -> None:
-        """``steps`` splat-only steps (cameras held) at the last step's schedule, images in the run's order."""
-        t0 = time.perf_counter()
-        last = self.cfg.optim.steps - 1
-        for k in range(steps):
-            self._check_stop("in the splat fit after the final adjustment")
-            if not self.order:
-                self.order = torch.randperm(len(self.scene), generator=self.gen).tolist()
-            self.train_step(last, self.order.pop(), splats_only=True)
-            if self.on_phase is not None:
-                self.on_phase("splats (cameras held)", k + 1, steps)
-        if self.ba_report is not None:
-            self.ba_report["splat_steps"] = steps
-        self.ba_splats_s += time.perf_counter() - t0
 
     def request_stop(self) -> None:
         """Ask the loop to write a checkpoint and stop after the current step (signal-safe); after
@@ -913,7 +564,7 @@ class Refiner:
     def stop_requested(self) -> bool:
         return self._stop
 
-    def _check_stop(self, where: str) -> None:
+    def check_stop(self, where: str) -> None:
         """After the steps: on a stop, checkpoint (the end of the steps) and raise Interrupted."""
         if self._stop:
             if self._checkpoint is not None:
@@ -976,7 +627,7 @@ class Refiner:
         self.polish_s = float(st.get("polish_s", 0.0))
         self.lm_s = float(st.get("lm_s", 0.0))
         if "undistort" in st:
-            self._undistort_to({int(cid): K for cid, K in st["undistort"].items()})
+            self.undistort_to({int(cid): K for cid, K in st["undistort"].items()})
         if self.track_term is not None and st.get("track_points") is not None:
             self.track_term.X = st["track_points"].clone()
 
@@ -987,7 +638,7 @@ class Refiner:
         ``RefineResult.viewmats`` afterwards, not with ``render_view``."""
         scene = self.scene
         final = self.evaluate(refined=True)
-        self._undistort_to(None)  # the input cameras are scored on the photos as they undistort them
+        self.undistort_to(None)  # the input cameras are scored on the photos as they undistort them
         input_cams = self.evaluate(refined=False)
         V_in = torch.stack([torch.from_numpy(image_pose(scene.input_reconstruction, im.image_id)) for im in scene.images])
         V1 = self.cams.viewmats()

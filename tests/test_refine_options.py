@@ -5,12 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from benchmark_scripts import load_benchmark
 from conftest import demo_scene_dir
+
 from posesplat.config import apply_overrides, load_config
 from posesplat.refiner import Refiner
 from posesplat.scene import Scene
+from posesplat.stages import camera_jacobian
 
 pytestmark = pytest.mark.slow  # runs the refiner or subprocesses: pytest -m "not slow" leaves it out
 
@@ -62,7 +63,7 @@ def test_camera_polish_moves_only_the_cameras_and_lowers_the_loss(tmp_path_facto
     background = r.background.detach().clone()
     cams = [p.detach().clone() for p in r.cams.parameters()]
     before = r.evaluate()["loss"]
-    r.polish_cameras(40)
+    r.polish.run_at(r, 40)
     assert all(torch.equal(v, splats[k]) for k, v in r.splats.params().items()), "the splats moved"
     assert torch.equal(r.background.detach(), background)
     assert all(not torch.equal(p, q) for p, q in zip(r.cams.parameters(), cams)), "a camera group stayed"
@@ -75,7 +76,7 @@ def test_camera_polish_runs_every_n_steps_after_the_warmup_and_at_the_end(tmp_pa
     r = _demo_refiner(tmp_path_factory, ["cameras.warmup=5", "cameras.polish_every=4", "optim.steps=15",
                                          "cameras.polish_epochs=1", "rerun.enabled=false"])
     calls = []
-    monkeypatch.setattr(r, "polish_cameras", lambda step: calls.append(step))
+    monkeypatch.setattr(r.polish, "run_at", lambda r_, step: calls.append(step))
     r.run()
     assert calls == [9, 13, 15]
 
@@ -87,7 +88,7 @@ def test_camera_polish_of_poses_only_holds_the_intrinsics(tmp_path_factory):
         r.train_step(step, step % len(r.scene))
     K = r.cams.camera_intrinsics().detach().clone()
     V = r.cams.viewmats().detach().clone()
-    r.polish_cameras(10)
+    r.polish.run_at(r, 10)
     assert torch.equal(r.cams.camera_intrinsics().detach(), K)
     assert not torch.equal(r.cams.viewmats().detach(), V)
 
@@ -142,15 +143,15 @@ def test_pose_lm_moves_only_the_free_poses_and_brings_a_knocked_pose_back(tmp_pa
     trained = r.cams.pose_delta.detach().clone()
     with torch.no_grad():
         exact = r.render_view(0, 1)[2].detach().clone()
-    real_target = r._target
-    monkeypatch.setattr(r, "_target", lambda i, f: exact if (i, f) == (0, 1) else real_target(i, f))
+    real_target = r.target_image
+    monkeypatch.setattr(r, "target_image", lambda i, f: exact if (i, f) == (0, 1) else real_target(i, f))
     knock = torch.tensor([1.0, -1.0, 0.5, 1.0, 1.0, -0.5], dtype=torch.float64)  # units: ~px of motion
     with torch.no_grad():
         r.cams.pose_delta[0] += knock
     splats = {k: v.detach().clone() for k, v in r.splats.params().items()}
     K = r.cams.camera_intrinsics().detach().clone()
     V1 = r.cams.viewmats()[1].detach().clone()
-    r.lm_poses()
+    r.stage("pose LM").poses(r)
     assert all(torch.equal(v, splats[k]) for k, v in r.splats.params().items()), "the splats moved"
     assert torch.equal(r.cams.camera_intrinsics().detach(), K), "the intrinsics moved"
     assert torch.equal(r.cams.viewmats()[1].detach(), V1), "a fixed image moved"
@@ -170,7 +171,7 @@ def test_camera_lm_brings_knocked_intrinsics_and_poses_back(tmp_path_factory, mo
         r.train_step(step, step % len(r.scene))
     with torch.no_grad():
         exact = [r.render_view(i, 1)[2].detach().clone() for i in range(len(r.scene))]
-    monkeypatch.setattr(r, "_target", lambda i, f: exact[i] if f == 1 else None)
+    monkeypatch.setattr(r, "target_image", lambda i, f: exact[i] if f == 1 else None)
     poses, K = r.cams.pose_delta.detach().clone(), r.cams.camera_intrinsics().detach().clone()
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
@@ -179,7 +180,7 @@ def test_camera_lm_brings_knocked_intrinsics_and_poses_back(tmp_path_factory, mo
         r.cams.pp_delta += torch.tensor([1.5, -1.0], dtype=torch.float64) / r.cams.sizes[0] / r.cams.pp_unit
     knocked = r.cams.camera_intrinsics().detach().clone()
     splats = {k: v.detach().clone() for k, v in r.splats.params().items()}
-    r.lm_cameras()
+    r.stage("pose LM").cameras(r)
     assert all(torch.equal(v, splats[k]) for k, v in r.splats.params().items()), "the splats moved"
     got = r.cams.camera_intrinsics().detach()
     assert float((got - K).abs().max()) < 0.1 * float((knocked - K).abs().max()), (K, knocked, got)
@@ -201,9 +202,9 @@ def test_pose_lm_exact_jacobian_agrees_with_the_lm_central_differences(tmp_path_
     index = 2
     with torch.no_grad():
         r.exposure[index, :, :3] -= 0.4 * torch.eye(3)
-        target = r._target(index, 1)
-        weights = r._weights(index, 1, target)
-        J = r._pose_jacobian(index, target, weights).double()
+        target = r.target_image(index, 1)
+        weights = r.loss_weights(index, 1, target)
+        J = camera_jacobian(r, index, target, weights).double()
         x0 = r.cams.pose_delta[index].detach().clone()
 
         def residual(x):
@@ -227,15 +228,16 @@ def test_pose_lm_runs_once_after_the_loop_and_lands_in_the_report(tmp_path_facto
     r = _demo_refiner(tmp_path_factory, ["cameras.warmup=2", "optim.steps=6", "cameras.lm_iterations=1",
                                          "rerun.enabled=false", "cameras.final_ba=none"])
     calls = []
-    real = r.lm_poses
-    monkeypatch.setattr(r, "lm_poses", lambda: (calls.append(r.step), real()))
+    lm = r.stage("pose LM")
+    real = lm.poses
+    monkeypatch.setattr(lm, "poses", lambda r_: (calls.append(r.step), real(r_)))
     report = r.run().report
     assert calls == [6]
     assert report["pose_lm"]["images"] == len(r.scene) and report["time_s"]["camera_lm"] > 0
     assert report["pose_lm"]["loss_after"] <= report["pose_lm"]["loss_before"]
     off = _demo_refiner(tmp_path_factory, ["cameras.warmup=2", "optim.steps=6", "cameras.lm_iterations=0",
                                            "rerun.enabled=false"])
-    monkeypatch.setattr(off, "lm_poses", lambda: calls.append("off"))
+    monkeypatch.setattr(off.stage("pose LM"), "poses", lambda r_: calls.append("off"))
     assert off.run().report["pose_lm"]["images"] == 0 and calls == [6]
 
 
@@ -244,22 +246,23 @@ def test_final_ba_adjusts_the_cameras_to_the_tracks_then_fits_the_splats_to_them
             "cameras.lm_iterations=1", "cameras.final_ba=poses+focal"]
     r = _demo_refiner(tmp_path_factory, over)
     calls, seen = [], {}
-    monkeypatch.setattr(r, "lm_poses", lambda: calls.append("lm"))
-    adjust, fit = r.adjust_to_tracks, r.fit_splats
+    monkeypatch.setattr(r.stage("pose LM"), "poses", lambda r_: calls.append("lm"))
+    final, refit = r.stage("final adjustment"), r.stage("splat re-fit")
+    adjust, fit = final.adjust, refit.fit
 
-    def watched_adjust(**kw):
+    def watched_adjust(r_, **kw):
         seen["before"] = (r.cams.viewmats().detach().clone(), r.cams.camera_intrinsics().detach().clone())
-        adjust(**kw)
+        adjust(r_, **kw)
         seen["after"] = (r.cams.viewmats().detach().clone(), r.cams.camera_intrinsics().detach().clone(),
                          r.splats.means.detach().clone())
 
-    def watched_fit(steps):
-        fit(steps)
+    def watched_fit(r_, steps):
+        fit(r_, steps)
         seen["fitted"] = (r.cams.viewmats().detach().clone(), r.cams.camera_intrinsics().detach().clone(),
                           r.splats.means.detach().clone())
 
-    monkeypatch.setattr(r, "adjust_to_tracks", watched_adjust)
-    monkeypatch.setattr(r, "fit_splats", watched_fit)
+    monkeypatch.setattr(final, "adjust", watched_adjust)
+    monkeypatch.setattr(refit, "fit", watched_fit)
     report = r.run().report
     assert calls == [], "the pose LM ran though the adjustment overwrites the poses"
     (V0, K0), (V1, K1, m1), (V2, K2, m2) = seen["before"], seen["after"], seen["fitted"]
@@ -279,29 +282,31 @@ def test_final_ba_off_or_poses_only(tmp_path_factory):
     base = ["cameras.warmup=2", "optim.steps=6", "rerun.enabled=false", "cameras.lm_iterations=0"]
     assert _demo_refiner(tmp_path_factory, base + ["cameras.final_ba=none"]).run().report["final_ba"] is None
     r = _demo_refiner(tmp_path_factory, base + ["cameras.final_ba=poses", "cameras.final_ba_splat_steps=0"])
-    seen, adjust = [], r.adjust_to_tracks
+    final = r.stage("final adjustment")
+    seen, adjust = [], final.adjust
 
-    def watched(**kw):
+    def watched(r_, **kw):
         seen.append(r.cams.camera_intrinsics().detach().clone())
-        adjust(**kw)
+        adjust(r_, **kw)
 
-    r.adjust_to_tracks = watched
+    final.adjust = watched
     ba = r.run().report["final_ba"]
     assert ba["poses"] and not ba["focal"] and len(seen) == 1
     assert torch.equal(seen[0], r.cams.camera_intrinsics().detach()), "poses only, but an intrinsic moved"
 
 
 def _watch_adjust(r, snapshot) -> list:
-    """Wrap ``r.adjust_to_tracks`` so that ``snapshot()`` is taken just before and just after it;
-    returns the list the snapshots go into."""
-    seen, adjust = [], r.adjust_to_tracks
+    """Wrap the final adjustment's ``adjust`` so that ``snapshot()`` is taken just before and just
+    after it; returns the list the snapshots go into."""
+    final = r.stage("final adjustment")
+    seen, adjust = [], final.adjust
 
-    def watched(**kw):
+    def watched(r_, **kw):
         seen.append(snapshot())
-        adjust(**kw)
+        adjust(r_, **kw)
         seen.append(snapshot())
 
-    r.adjust_to_tracks = watched
+    final.adjust = watched
     return seen
 
 
@@ -410,7 +415,7 @@ def test_no_restarts_nor_final_ba_where_most_images_have_a_camera_of_their_own(t
     most = Refiner(_demo_with_lone_cameras(tmp_path_factory, count=9), cfg)
     assert half.restart_steps == [6] and most.restart_steps == []
     half.step = most.step = cfg.optim.steps
-    assert half._final_ba_moves() == (True, True) and most._final_ba_moves() == (False, False)
+    assert half.final_ba_moves() == (True, True) and most.final_ba_moves() == (False, False)
 
 
 def test_restart_at_seeds_the_splats_afresh_and_keeps_the_cameras(tmp_path_factory):
@@ -454,13 +459,13 @@ def test_a_resumed_run_across_a_restart_ends_bit_for_bit_as_an_uninterrupted_one
 def test_final_ba_without_tracks_leaves_the_cameras_and_says_so(tmp_path_factory, monkeypatch):
     import pycolmap
 
-    import posesplat.refiner as refine_module
+    import posesplat.stages as stages_module
 
     r = _demo_refiner(tmp_path_factory, ["cameras.warmup=2", "optim.steps=6", "rerun.enabled=false",
                                          "cameras.lm_iterations=0", "cameras.final_ba=poses+focal"])
-    monkeypatch.setattr(refine_module, "retriangulated", lambda rec: pycolmap.Reconstruction())
+    monkeypatch.setattr(stages_module, "retriangulated", lambda rec: pycolmap.Reconstruction())
     fits = []
-    monkeypatch.setattr(r, "fit_splats", lambda steps: fits.append(steps))
+    monkeypatch.setattr(r.stage("splat re-fit"), "fit", lambda r_, steps: fits.append(steps))
     seen = _watch_adjust(r, lambda: r.cams.viewmats().detach().clone())
     ba = r.run().report["final_ba"]
     assert ba["skipped"] == "no tracks" and not ba["poses"] and fits == []
@@ -494,26 +499,26 @@ def test_mask_invalid_leaves_the_undistortion_margin_out_of_the_loss(tmp_path_fa
     plain = Refiner(scene, apply_overrides(load_config(None), overrides))
     _, target, img = masked.render_view(0, factor)
     img = img.detach()
-    weights = masked._weights(0, factor, target)
-    assert plain._weights(0, factor, target) is None
+    weights = masked.loss_weights(0, factor, target)
+    assert plain.loss_weights(0, factor, target) is None
     l1, ss = weights
     assert 0.5 < float(l1.mean()) < 0.999 and float(ss.mean()) < float(l1.mean())  # a margin, SSIM's wider
     if factor == 1:
         assert torch.equal(l1[..., 0] == 0, scene.valid_mask(scene.images[0].camera_id) <= 0.999)
     # whatever the photo holds in the margin, the masked loss is the same; the plain one is not
     changed = torch.where(l1 == 0, 1.0 - target, target)
-    a, b = masked._loss(img, target, weights), masked._loss(img, changed, weights)
+    a, b = masked.loss(img, target, weights), masked.loss(img, changed, weights)
     assert torch.allclose(a, b, rtol=0, atol=1e-7), (float(a), float(b))
-    assert abs(float(plain._loss(img, target)) - float(plain._loss(img, changed))) > 1e-4
+    assert abs(float(plain.loss(img, target)) - float(plain.loss(img, changed))) > 1e-4
     # and inside the photo it still counts
     inner = torch.where(ss > 0, 1.0 - target, target)
-    assert abs(float(masked._loss(img, inner, weights)) - float(a)) > 1e-3
+    assert abs(float(masked.loss(img, inner, weights)) - float(a)) > 1e-3
 
 
 def test_mask_invalid_changes_nothing_for_pinhole_cameras(tmp_path_factory):
     r = _demo_refiner(tmp_path_factory, ["optim.mask_invalid=true"])
     _, target, img = r.render_view(0)
-    assert r._weights(0, 1, target) is None
+    assert r.loss_weights(0, 1, target) is None
 
 
 def test_undistort_with_gives_the_photos_a_model_with_those_intrinsics_gives(tmp_path_factory):
@@ -566,13 +571,14 @@ def test_reundistort_remakes_the_photos_about_the_intrinsics_at_each_restart_and
     cid = r.scene.images[0].camera_id
     model_K = r.scene.cameras[cid].full_intrinsics
     seen = []
-    restart, fit = r.restart_splats, r.fit_splats
+    refit = r.stage("splat re-fit")
+    restart, fit = r.restart_splats, refit.fit
     monkeypatch.setattr(r, "restart_splats", lambda: (seen.append(("restart", r.scene.undistortion_intrinsics(cid),
                                                                    tuple(r.cams.camera_intrinsics()[0].tolist()))),
                                                       restart()))
-    monkeypatch.setattr(r, "fit_splats", lambda steps: (seen.append(("fit", r.scene.undistortion_intrinsics(cid),
-                                                                     tuple(r.cams.camera_intrinsics()[0].tolist()))),
-                                                        fit(steps)))
+    monkeypatch.setattr(refit, "fit", lambda r_, steps: (seen.append(("fit", r.scene.undistortion_intrinsics(cid),
+                                                                      tuple(r.cams.camera_intrinsics()[0].tolist()))),
+                                                         fit(r_, steps)))
     result = r.run()
     assert [w for w, *_ in seen] == ["restart", "fit"]
     for what, used, current in seen:
@@ -621,7 +627,7 @@ def test_a_step_with_a_non_finite_gradient_changes_nothing_and_is_reported(tmp_p
 def test_the_initial_adjustment_keeps_the_better_of_its_two_rounds(tmp_path_factory, monkeypatch, bad_round):
     """The adjustment runs again from points triangulated under its cameras; the round with the
     lower reprojection error is adopted (here one round is spoiled: its principal point 6 px off)."""
-    import posesplat.refiner as refine_module
+    import posesplat.stages as refine_module
     from posesplat.scene import pinhole_intrinsics, set_pinhole_intrinsics
 
     real, calls = refine_module.adjust_everything, []
