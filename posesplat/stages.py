@@ -39,6 +39,7 @@ from .tracks import (
     principal_points,
     principal_points_from_tracks,
     retriangulated,
+    with_observations_of,
 )
 
 # a posesplat.refiner.Refiner: it imports this module, so an import back would be a cycle
@@ -394,6 +395,15 @@ class FinalAdjustment(Stage):
                                                          if bool(r.lone_cameras[k])})
         out = adjust_to_tracks(start, poses=poses, focal=focal, principal_point=free_pp, constant_images=fixed_images,
                                constant_cameras=fixed_cameras, triangulated=True)
+        if free_pp and c.final_ba_keypoints == "input" and self.keypoints_adopted(r):
+            # poses and focal lengths once more, on the input's keypoints: principal points and
+            # distortion stay where the aligned keypoints put them
+            again = with_observations_of(r.scene.input_reconstruction, out)
+            out2 = adjust_to_tracks(again, poses=poses, focal=focal, principal_point=False,
+                                    constant_images=fixed_images, constant_cameras=fixed_cameras, triangulated=True)
+            r.ba_report["input_keypoints"] = {"points": len(again.points3D), "reprojection_px": {
+                "before": reprojection_errors(again)["mean"], "after": reprojection_errors(out2)["mean"]}}
+            out = out2
         lone, limit, std = (self.lone_pp_cameras(r) if focal else []), c.lone_pp_from_tracks, {}
         if lone:
             out, std = principal_points_from_tracks(out, lone, limit, poses=poses, focal=focal,
@@ -429,6 +439,12 @@ class FinalAdjustment(Stage):
             "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
             "focal_moved_pct": [float(v) for v in (100 * (cams.camera_intrinsics()[:, :2] / K0[:, :2] - 1)).abs().amax(1)],
         })
+
+    @staticmethod
+    def keypoints_adopted(r: Refiner) -> bool:
+        """Whether the model's keypoints are the keypoint stage's (the initial adjustment adopted them)."""
+        rep = r.initial_ba_report or {}
+        return bool(rep.get("keypoints", {}).get("adopted"))
 
     @staticmethod
     def lone_pp_cameras(r: Refiner) -> list[int]:

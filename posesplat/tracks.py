@@ -18,7 +18,7 @@ import pycolmap
 import torch
 
 from .gauge import camera_similarity
-from .io import all_observations, image_pose, pinhole_intrinsics
+from .io import all_observations, image_pose, pinhole_intrinsics, set_image_pose
 from .metrics import bundle_adjust, tracks_intrinsics
 
 
@@ -100,6 +100,17 @@ def retriangulated(rec: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
     for pid in [pid for pid in work.points3D if pid not in keep]:
         work.delete_point3D(pid)
     return work
+
+
+def with_observations_of(obs: pycolmap.Reconstruction, cams: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
+    """``obs``'s keypoints and tracks under ``cams``' poses and camera parameters (distortion
+    included; the two share image and camera ids), the points triangulated from those cameras."""
+    work = pycolmap.Reconstruction(obs)
+    for cid, cam in cams.cameras.items():
+        work.camera(cid).params = cam.params
+    for iid in cams.reg_image_ids():
+        set_image_pose(work, iid, image_pose(cams, iid))
+    return retriangulated(work)
 
 
 def adjust_to_tracks(rec: pycolmap.Reconstruction, *, poses: bool = True, focal: bool = True,
