@@ -1,15 +1,17 @@
-# Cameras only, in seconds (fox's 50 photos at 1920x1080: 33 s on 2 cores): the keypoint stage and the initial bundle adjustment (the two
-# stages the default's cameras come from, docs/accuracy.md), one splat step, no final adjustment.
+# Cameras only, in seconds (fox's 50 photos at 1920x1080: about 45 s on 2 cores): the default's cameras without its
+# photometric fit. The keypoint stage and the initial bundle adjustment, one splat step with the cameras held, then the
+# final adjustment (the stages the default's cameras come from, docs/accuracy.md).
 # splats.ply and the Rerun recording are of a scene fitted for one step: not worth looking at.
 # Merged over the defaults (configs/default.yaml).
 splats:
   restart_at: []
 
 cameras:
-  final_ba: none          # the cameras stay where the initial adjustment put them
+  warmup: 1               # no camera step: the one step is the splats'
+  final_ba_splat_steps: 0 # no splats worth re-fitting
 
 optim:
-  steps: 1                # the cameras never move: their warm-up (50 steps) outlasts the run
+  steps: 1
 
 run:
   checkpoint_every: 0

@@ -97,9 +97,9 @@ cameras:
                           # photometric fit put them) | all (those free too); not where most images have a camera of their
                           # own. all: the cameras end where the keypoints and tracks put them (garden through SfM: 0.044 deg,
                           # 0.18 px; none: 0.057 deg, 0.22 px, translation 0.00025 against 0.00032; docs/accuracy.md)
-  final_ba_keypoints: aligned # with all, where the keypoint stage's keypoints were kept: the final poses and focal lengths from
-                          # those (aligned) or from the model's own (input), principal points and distortion held where the
-                          # aligned keypoints put them
+  final_ba_keypoints: input # with all, where the keypoint stage's keypoints were kept: the final poses from those (aligned)
+                          # or re-adjusted to the model's own (input), every intrinsic held where the aligned ones put it
+                          # (they pin the intrinsics, but bend the path: garden's translation 0.00037 -> 0.00027)
   final_ba_splat_steps: 300  # [0, 1000000] splat-only steps after it, cameras held, so the splats fit the adjusted cameras
                           # (fox: 23.5 dB; 600 steps 23.7, 1200 23.9, each 300 about a minute on 2 cores)
   lone_pp_from_tracks: 1.0 # [0.0, 10000.0] with poses+focal: a camera one image alone sees (the others sharing theirs) takes its

@@ -250,11 +250,11 @@ class CamerasConfig:
     # When it moves the poses, the pose LM above is skipped: the adjustment would overwrite it
     final_ba: Literal["none", "poses", "poses+focal", "all"] = "all"
     # with all, where the keypoint stage's keypoints were adopted: which keypoints the final poses
-    # and focal lengths come from. aligned: those (as the principal point and the distortion);
-    # input: the model's own, re-adjusted with the principal points and the distortion held where
-    # the aligned keypoints put them (the aligned tracks pin the intrinsics better, but bend the
-    # path: garden's translation 0.00037 against 0.00024 from the input's keypoints, docs/accuracy.md)
-    final_ba_keypoints: Literal["aligned", "input"] = "aligned"
+    # come from. aligned: those (as the intrinsics); input: the model's own, the poses re-adjusted
+    # to them with every intrinsic held where the aligned keypoints put it (those pin the
+    # intrinsics better but bend the path: through SfM, garden's translation 0.00037 -> 0.00027,
+    # rotation 0.081 -> 0.074 deg; fox's 0.00159 -> 0.00144, 0.160 -> 0.161 deg; docs/accuracy.md)
+    final_ba_keypoints: Literal["aligned", "input"] = "input"
     final_ba_splat_steps: int = _f(300, 0, MAX_STEPS)  # splat-only steps after it, cameras held, so the splats fit them
     # with poses+focal: a camera that one image alone sees (the others sharing theirs) takes its
     # principal point from the tracks too where they pin it to this 1-sigma (full-resolution px) or

@@ -395,11 +395,11 @@ class FinalAdjustment(Stage):
                                                          if bool(r.lone_cameras[k])})
         out = adjust_to_tracks(start, poses=poses, focal=focal, principal_point=free_pp, constant_images=fixed_images,
                                constant_cameras=fixed_cameras, triangulated=True)
-        if free_pp and c.final_ba_keypoints == "input" and self.keypoints_adopted(r):
-            # poses and focal lengths once more, on the input's keypoints: principal points and
-            # distortion stay where the aligned keypoints put them
+        if free_pp and poses and c.final_ba_keypoints == "input" and self.keypoints_adopted(r):
+            # the poses once more, on the input's keypoints, every intrinsic held where the aligned
+            # keypoints put it: those pin the intrinsics better but bend the path (docs/accuracy.md)
             again = with_observations_of(r.scene.input_reconstruction, out)
-            out2 = adjust_to_tracks(again, poses=poses, focal=focal, principal_point=False,
+            out2 = adjust_to_tracks(again, poses=True, focal=False, principal_point=False,
                                     constant_images=fixed_images, constant_cameras=fixed_cameras, triangulated=True)
             r.ba_report["input_keypoints"] = {"points": len(again.points3D), "reprojection_px": {
                 "before": reprojection_errors(again)["mean"], "after": reprojection_errors(out2)["mean"]}}

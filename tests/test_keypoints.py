@@ -204,9 +204,10 @@ def test_the_pipeline_adopts_the_aligned_keypoints_only_where_the_adjustment_fit
 
 
 @pytest.mark.slow
-def test_the_cameras_only_config_writes_the_initial_adjustments_cameras(demo):
-    """configs/cameras-only.yaml: the written cameras are those the keypoint stage and the initial
-    adjustment give (a Refiner built with the same config holds them), not the input's."""
+def test_the_cameras_only_config_writes_the_initial_and_final_adjustments_cameras(demo):
+    """configs/cameras-only.yaml: the written cameras are those the keypoint stage, the initial
+    adjustment and the final adjustment give (composed here by hand on a Refiner of the same
+    config, no photometric step), not the input's."""
     from pathlib import Path
 
     import posesplat
@@ -217,13 +218,18 @@ def test_the_cameras_only_config_writes_the_initial_adjustments_cameras(demo):
 
     config = Path(__file__).resolve().parents[1] / "configs" / "cameras-only.yaml"
     res = posesplat.refine(demo / "sparse" / "0", demo / "images", config)
-    adjusted = Refiner(Scene.load(demo / "sparse" / "0", demo / "images"), load_config(config)).scene.reconstruction
+    r = Refiner(Scene.load(demo / "sparse" / "0", demo / "images"), load_config(config))  # the initial adjustment
+    r.step = r.cfg.optim.steps
+    r.warmup_eval = r.evaluate(refined=False)
+    r.stage("final adjustment").run(r)
+    by_hand = r.finish(0.0)
     inp, _ = load_model(demo / "sparse" / "0")
-    assert res.report["iterations"] == 1
+    assert res.report["iterations"] == 1 and res.report["final_ba"]["splat_steps"] == 0
+    assert "skipped" not in res.report["final_ba"]
     for iid in inp.reg_image_ids():
-        np.testing.assert_allclose(image_pose(res.model, iid), image_pose(adjusted, iid), atol=1e-9)
+        np.testing.assert_allclose(image_pose(res.model, iid), by_hand.viewmats[iid], atol=1e-9)
         assert np.abs(image_pose(res.model, iid) - image_pose(inp, iid)).max() > 1e-4
     for cid in inp.cameras:
         got = pinhole_intrinsics(res.model.camera(cid))
-        np.testing.assert_allclose(got, pinhole_intrinsics(adjusted.camera(cid)), atol=1e-9)
+        np.testing.assert_allclose(got, by_hand.intrinsics[cid], atol=1e-9)
         assert abs(got[2] - pinhole_intrinsics(inp.camera(cid))[2]) > 0.5  # the principal point moved

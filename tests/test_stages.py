@@ -57,15 +57,15 @@ def _final(demo, keypoints: str):
     return r.cams.viewmats().detach().clone(), r.cams.camera_intrinsics().detach().clone(), r
 
 
-def test_the_final_adjustment_on_the_input_keypoints_holds_the_aligned_principal_point(demo):
-    """``final_ba_keypoints: input``: the principal point is the one the (here biased) adopted
-    keypoints give, the poses and focal lengths are re-fitted to the input's own keypoints, so
-    they fit those better than the poses fitted to the biased ones."""
+def test_the_final_adjustment_on_the_input_keypoints_holds_the_aligned_intrinsics(demo):
+    """``final_ba_keypoints: input``: the intrinsics are those the (here biased) adopted keypoints
+    give, the poses are re-fitted to the input's own keypoints, so they fit those better than the
+    poses fitted to the biased ones."""
     V_a, K_a, ra = _final(demo, "aligned")
     V_i, K_i, ri = _final(demo, "input")
     assert "input_keypoints" in ri.ba_report and "input_keypoints" not in ra.ba_report
-    assert torch.equal(K_a[:, 2:], K_i[:, 2:]), "the principal point moved in the second adjustment"
-    assert not torch.equal(V_a, V_i) and not torch.equal(K_a[:, :2], K_i[:, :2])
+    assert torch.equal(K_a, K_i), "an intrinsic moved in the second adjustment"
+    assert not torch.equal(V_a, V_i)
 
     def on_input(r):  # mean reprojection of the input's keypoints under r's cameras, points re-fitted
         rec = with_cameras(r.scene.input_reconstruction, viewmats=r.cams.export_viewmats(),
