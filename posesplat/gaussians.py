@@ -46,6 +46,7 @@ import os
 from typing import Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
+import plyfile
 import torch
 from torch import nn
 
@@ -403,63 +404,30 @@ def save_ply(splats: Splats, path: Union[str, os.PathLike]) -> None:
         data = torch.cat([c.to(torch.float32) for c in cols], 1).numpy().astype("<f4", copy=False)
     names = ply_field_names(splats.sh_degree)
     assert data.shape[1] == len(names)
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {n}\n"
-              + "".join(f"property float {name}\n" for name in names)
-              + "end_header\n").encode("ascii")
+    vertex = np.ascontiguousarray(data).view(np.dtype([(name, "<f4") for name in names])).reshape(n)
+    ply = plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")], text=False, byte_order="<")
     with atomic_file(path) as f:
-        f.write(header)
-        f.write(np.ascontiguousarray(data).tobytes())
-
-
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+        ply.write(f)
 
 
 def load_ply(path: Union[str, os.PathLike], dtype: torch.dtype = torch.float32) -> Splats:
-    """Read a 3DGS PLY (binary little endian; the vertex element first, scalar properties).
+    """Read a 3DGS PLY (through plyfile: binary of either byte order, or ASCII; the vertex element
+    first, scalar properties).
 
     Properties are found by name, so files with extra properties or other orders load too; the SH
     degree follows from the number of f_rest_* properties (0, 9, 24 or 45). Normals are ignored.
     """
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            raise ValueError(f"{path}: not a PLY file")
-        fmt = None
-        elements = []  # (name, count, [(prop, type)])
-        while True:
-            line = f.readline()
-            if not line:
-                raise ValueError(f"{path}: no end_header")
-            words = line.decode("ascii", errors="replace").split()
-            if not words or words[0] in ("comment", "obj_info"):
-                continue
-            if words[0] == "end_header":
-                break
-            if words[0] == "format":
-                fmt = words[1]
-            elif words[0] == "element":
-                elements.append((words[1], int(words[2]), []))
-            elif words[0] == "property":
-                if not elements:
-                    raise ValueError(f"{path}: property before any element")
-                if words[1] == "list":
-                    raise ValueError(f"{path}: list properties are not supported ({line!r})")
-                if words[1] not in _PLY_TYPES:
-                    raise ValueError(f"{path}: unknown property type {words[1]!r}")
-                elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
-        if fmt != "binary_little_endian":
-            raise ValueError(f"{path}: only binary_little_endian PLY is supported, got {fmt!r}")
-        if not elements or elements[0][0] != "vertex":
-            raise ValueError(f"{path}: the first element must be 'vertex'")
-        _, n, props = elements[0]
-        dt = np.dtype([(name, "<" + t) for name, t in props])
-        raw = f.read(dt.itemsize * n)
-        if len(raw) != dt.itemsize * n:
-            raise ValueError(f"{path}: truncated: {n} vertices need {dt.itemsize * n} bytes, got {len(raw)}")
-    v = np.frombuffer(raw, dtype=dt, count=n)
-    have = set(dt.names)
+    try:
+        ply = plyfile.PlyData.read(os.fspath(path))
+    except (plyfile.PlyParseError, ValueError, UnicodeDecodeError) as e:  # plyfile's messages say where
+        raise ValueError(f"{path}: not a readable PLY file: {e}") from None
+    if not ply.elements or ply.elements[0].name != "vertex":
+        raise ValueError(f"{path}: the first element must be 'vertex'")
+    vertex = ply.elements[0]
+    if any(isinstance(p, plyfile.PlyListProperty) for p in vertex.properties):
+        raise ValueError(f"{path}: list properties are not supported")
+    v, n = vertex.data, vertex.count
+    have = set(v.dtype.names or ())
     n_rest = sum(1 for name in have if name.startswith("f_rest_"))
     if n_rest % 3 != 0:
         raise ValueError(f"{path}: {n_rest} f_rest properties is not a multiple of 3")

@@ -161,8 +161,16 @@ def test_ply_layout_is_3dgs_and_round_trip_is_exact(tmp_path):
     assert all(torch.equal(getattr(back0, k), getattr(s0, k)) for k in PARAM_NAMES)
 
     (tmp_path / "cut.ply").write_bytes((tmp_path / "d0.ply").read_bytes()[:-3])
-    with pytest.raises(ValueError, match="truncated"):
+    with pytest.raises(ValueError, match="cut.ply: not a readable PLY file: .*early end-of-file"):
         load_ply(tmp_path / "cut.ply")
+    # other writers' PLYs: ASCII, or big endian, load to the same splats (float32 both ways)
+    import plyfile
+
+    binary = plyfile.PlyData.read(str(path))
+    for name, kw in (("ascii.ply", {"text": True}), ("big.ply", {"byte_order": ">"})):
+        plyfile.PlyData(binary.elements, **kw).write(str(tmp_path / name))
+        other = load_ply(tmp_path / name)
+        assert all(torch.equal(getattr(other, k), getattr(s, k)) for k in PARAM_NAMES), name
 
 
 # -------------------------------------------------------------------- densification
