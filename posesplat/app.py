@@ -40,7 +40,7 @@ from .environment import describe
 from .errors import DiskFullError, InputError, not_a_regular_file
 from .log import logger as log
 
-__all__ = ["refine", "Result", "SCHEMA_VERSION", "DEMO_OVERRIDES", "run_refine", "launch_workers", "write_model", "checkpoint_path", "demo_scene", "is_user_error",
+__all__ = ["refine", "Result", "SCHEMA_VERSION", "DEMO_OVERRIDES", "demo_config", "run_refine", "launch_workers", "write_model", "checkpoint_path", "demo_scene", "is_user_error",
            "write_json", "received_signals", "check_out"]
 
 
@@ -56,6 +56,19 @@ DEMO_OVERRIDES = [
     "splats.max_gaussians=40000", "splats.restart_at=[]", "cameras.final_ba=none", "run.checkpoint_every=0",
     "cameras.lr_pose=0.05", "cameras.lr_focal=0.1", "cameras.lr_pp=0.3",  # its photos are small: finer steps
 ]
+
+
+def demo_config():
+    """The configuration ``refine-cameras --demo`` runs with: the defaults and :data:`DEMO_OVERRIDES`
+    (the demo's photos are small: full-resolution fits, finer camera steps, no final adjustment).
+
+    >>> import posesplat
+    >>> posesplat.demo_config().optim.steps
+    900
+    """
+    from .config import apply_overrides, load_config
+
+    return apply_overrides(load_config(None), DEMO_OVERRIDES)
 
 
 def checkpoint_path(out: Path) -> Path:
@@ -626,6 +639,13 @@ class Result:
     report: dict
     out: Optional[Path] = None
     schema_version: int = SCHEMA_VERSION
+
+    @property
+    def background(self):
+        """[3] float32 tensor: the background colour the splats were fitted with (render with it)."""
+        import torch
+
+        return torch.tensor(self.report["background"], dtype=torch.float32)
 
     @property
     def intrinsics(self) -> dict[int, tuple[float, float, float, float]]:

@@ -692,6 +692,7 @@ class Refiner:
             "final_ba": self.ba_report,
             "skipped_steps": self.skipped,
             "gaussians": len(self.splats),
+            "background": [float(v) for v in self.background.detach()],  # the colour behind the splats
             "conditioning_px_per_unit": self.hints,
             "time_s": {"keypoints": self.keypoints_s, "initial_ba": self.initial_ba_s - self.keypoints_s, "train": train_s, "camera_polish": self.polish_s, "camera_lm": self.lm_s,
                        "final_ba": self.ba_s, "final_ba_splats": self.ba_splats_s,

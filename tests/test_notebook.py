@@ -34,8 +34,31 @@ def test_walkthrough_runs(tmp_path, monkeypatch):
     for cell in nb.cells:
         assert not any(o.get("output_type") == "error" for o in cell.get("outputs", []))
     text = _text(nb)
-    assert str(tmp_path) in text and list(tmp_path.glob("posesplat-walkthrough-*/walkthrough.rrd"))
+    assert str(tmp_path) in text and list(tmp_path.glob("posesplat-walkthrough-*/refined/refine.rrd"))
     assert "steps in" in text and "Rerun logging took" in text
     assert "before:" in text and "after:" in text
     figures = sum("image/png" in o.get("data", {}) for c in nb.cells for o in c.get("outputs", []))
-    assert figures >= 3  # loss curves, per-image errors, renders beside photos
+    assert figures >= 3  # per-image PSNR, per-image errors, renders beside photos
+
+
+def test_walkthrough_uses_only_public_names():
+    """The notebook imports nothing from posesplat's modules and uses only names in posesplat.__all__."""
+    import ast
+
+    import posesplat
+
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    used = set()
+    for cell in nb.cells:
+        if cell.cell_type != "code":
+            continue
+        for node in ast.walk(ast.parse(cell.source)):
+            if isinstance(node, ast.ImportFrom):
+                assert not (node.module or "").startswith("posesplat"), f"imports from {node.module}"
+            elif isinstance(node, ast.Import):
+                assert all(a.name == "posesplat" or not a.name.startswith("posesplat") for a in node.names)
+            elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "posesplat":
+                used.add(node.attr)
+    assert used, "the walk found no use of posesplat"
+    assert used <= set(posesplat.__all__), sorted(used - set(posesplat.__all__))
+    assert all(callable(getattr(posesplat, name)) for name in used)
