@@ -22,48 +22,23 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
+from posesplat.io import with_own_cameras
 from posesplat.metrics import pose_errors
 from posesplat.scene import load_model, pinhole_intrinsics, set_pinhole_intrinsics
 
 
-def _data_lines(path: Path) -> tuple[list[str], list[int]]:
-    """A text model file's lines and the indices of those that are not comments (empty ones kept:
-    images.txt gives an image without points an empty points line)."""
-    lines = path.read_text().splitlines()
-    return lines, [i for i, line in enumerate(lines) if not line.startswith("#")]
-
-
 def split_cameras(rec: pycolmap.Reconstruction, names: list[str]) -> tuple[pycolmap.Reconstruction, dict[str, int]]:
-    """A copy of ``rec`` (one camera) whose images ``names`` each get a copy of that camera.
-
-    Goes through COLMAP's text format without rigs.txt and frames.txt (as COLMAP wrote models before
-    rigs), so that pycolmap gives every camera its trivial rig. Returns the copy and name -> new id."""
-    if rec.num_cameras() != 1:
-        raise SystemExit(f"lone_cameras: the model has {rec.num_cameras()} cameras; need one shared camera")
-    with tempfile.TemporaryDirectory() as tmp:
-        d = Path(tmp)
-        rec.write_text(str(d))
-        for name in ("rigs.txt", "frames.txt"):
-            (d / name).unlink(missing_ok=True)
-        lines, data = _data_lines(d / "cameras.txt")
-        tok = lines[data[0]].split()
-        ids = {name: int(tok[0]) + 1 + k for k, name in enumerate(names)}
-        lines += [" ".join([str(cid)] + tok[1:]) for cid in ids.values()]
-        (d / "cameras.txt").write_text("\n".join(lines) + "\n")
-        lines, data = _data_lines(d / "images.txt")
-        for i in data[::2]:  # an image's pose line; the next data line holds its points
-            t = lines[i].split()
-            if t[9] in ids:
-                t[8] = str(ids[t[9]])
-                lines[i] = " ".join(t)
-        (d / "images.txt").write_text("\n".join(lines) + "\n")
-        return pycolmap.Reconstruction(str(d)), ids
+    """``posesplat.io.with_own_cameras``, as this benchmark's one-line error where the model has
+    more than one camera."""
+    try:
+        return with_own_cameras(rec, names)
+    except ValueError as e:
+        raise SystemExit(f"lone_cameras: {e}") from None
 
 
 def make(noisy: str, ref: str, out: Path, k: int, focal: float, pp: float, seed: int) -> dict:

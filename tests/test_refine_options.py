@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from benchmark_scripts import load_benchmark
 from conftest import demo_scene_dir
 
 from posesplat.config import apply_overrides, load_config
+from posesplat.io import with_own_cameras
 from posesplat.refiner import Refiner
 from posesplat.scene import Scene
 from posesplat.stages import camera_jacobian
@@ -317,7 +317,7 @@ def _demo_with_lone_cameras(tmp_path_factory, count: int = 1):
     demo = _demo_dir(tmp_path_factory)
     rec = pycolmap.Reconstruction(str(demo / "sparse" / "0"))
     first = [rec.image(i).name for i in sorted(rec.reg_image_ids())[:count]]
-    split, _ = load_benchmark("lone_cameras").split_cameras(rec, first)
+    split, _ = with_own_cameras(rec, first)
     out = tmp_path_factory.mktemp("lone") / "sparse"
     out.mkdir()
     split.write(str(out))

@@ -7,13 +7,19 @@ import numpy as np
 import pycolmap
 import pytest
 import torch
-
-from posesplat.metrics import perturb, pose_errors, reprojection_errors, with_cameras
-from benchmark_scripts import load_benchmark
-from posesplat.scene import load_model, pinhole_intrinsics, set_pinhole_intrinsics
-from posesplat.tracks import (Tracks, adjust_to_tracks, principal_points, principal_points_from_tracks, retriangulated,
-                              triangulate)
 from scenes import look_at
+
+from posesplat.io import with_own_cameras
+from posesplat.metrics import perturb, pose_errors, reprojection_errors, with_cameras
+from posesplat.scene import load_model, pinhole_intrinsics, set_pinhole_intrinsics
+from posesplat.tracks import (
+    Tracks,
+    adjust_to_tracks,
+    principal_points,
+    principal_points_from_tracks,
+    retriangulated,
+    triangulate,
+)
 
 
 def _synthetic():
@@ -137,7 +143,7 @@ def test_the_tracks_give_back_a_lone_cameras_principal_point_where_they_pin_it(d
     is over the limit, and every other camera, keep theirs."""
     truth, _ = load_model(demo / "reference" / "0")
     names = sorted(truth.image(i).name for i in truth.reg_image_ids())
-    split, ids = load_benchmark("lone_cameras").split_cameras(truth, [names[0], names[5], names[10]])
+    split, ids = with_own_cameras(truth, [names[0], names[5], names[10]])
     lone = list(ids.values())
     noisy = pycolmap.Reconstruction(split)
     for cid in lone:
@@ -166,8 +172,8 @@ def test_adjust_everything_frees_the_principal_point_and_keeps_the_frame(demo):
     """The demo's SfM-like model holds its principal point at the centre, 6.5 px off the truth's,
     and its focal length 2 % long: with every intrinsic free the tracks find both, and the result
     stays on the input's camera centres."""
-    from posesplat.tracks import adjust_everything
     from posesplat.metrics import camera_centers
+    from posesplat.tracks import adjust_everything
 
     rec = pycolmap.Reconstruction(str(demo / "sparse" / "0"))
     ref = pycolmap.Reconstruction(str(demo / "reference" / "0"))

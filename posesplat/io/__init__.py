@@ -28,9 +28,10 @@ from .colmap import (
                             image_pose,
                             load_model,
                             set_image_pose,
+                            with_own_cameras,
                             write_refined_model,
 )
 
 __all__ = ["PINHOLE_MODELS", "SINGLE_FOCAL_MODELS", "SUPPORTED_MODELS", "UNDISTORTED_MODELS", "pinhole_intrinsics",
            "set_pinhole_intrinsics", "MODEL_FILE_NAMES", "all_observations", "detect_format", "image_observations",
-           "image_pose", "load_model", "set_image_pose", "write_refined_model"]
+           "image_pose", "load_model", "set_image_pose", "with_own_cameras", "write_refined_model"]

@@ -280,3 +280,39 @@ def write_refined_model(
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return out_dir
+
+
+def _data_lines(path: Path) -> tuple[list[str], list[int]]:
+    """A text model file's lines and the indices of those that are not comments (empty ones kept:
+    images.txt gives an image without points an empty points line)."""
+    lines = path.read_text().splitlines()
+    return lines, [i for i, line in enumerate(lines) if not line.startswith("#")]
+
+
+def with_own_cameras(rec: pycolmap.Reconstruction, names: Sequence[str]) -> tuple[pycolmap.Reconstruction, dict[str, int]]:
+    """A copy of ``rec`` (one shared camera) whose images ``names`` each get a copy of that camera
+    (a model where those images were taken with cameras of their own); returns the copy and
+    name -> new camera id.
+
+    Goes through COLMAP's text format without rigs.txt and frames.txt (as COLMAP wrote models before
+    rigs), so that pycolmap gives every camera its trivial rig."""
+    if rec.num_cameras() != 1:
+        raise ValueError(f"with_own_cameras: the model has {rec.num_cameras()} cameras; it needs one shared camera")
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        rec.write_text(str(d))
+        for name in ("rigs.txt", "frames.txt"):
+            (d / name).unlink(missing_ok=True)
+        lines, data = _data_lines(d / "cameras.txt")
+        tok = lines[data[0]].split()
+        ids = {name: int(tok[0]) + 1 + k for k, name in enumerate(names)}
+        lines += [" ".join([str(cid)] + tok[1:]) for cid in ids.values()]
+        (d / "cameras.txt").write_text("\n".join(lines) + "\n")
+        lines, data = _data_lines(d / "images.txt")
+        for i in data[::2]:  # an image's pose line; the next data line holds its points
+            t = lines[i].split()
+            if t[9] in ids:
+                t[8] = str(ids[t[9]])
+                lines[i] = " ".join(t)
+        (d / "images.txt").write_text("\n".join(lines) + "\n")
+        return pycolmap.Reconstruction(str(d)), ids
