@@ -110,6 +110,13 @@ def main_refine(argv: Sequence[str]) -> int:
         p.error(f"--workers must be >= 1, got {a.workers}")
     if a.workers > 1 and "WORLD_SIZE" not in os.environ:
         return launch_workers(a.workers, ["refine", *argv])
+    if os.environ.get(LOCAL_WORKERS_ENV) == "1":
+        # a worker the launcher stops (SIGTERM, once another failed) ends quietly: pycolmap's glog
+        # installs a handler that prints a native crash report on import; until the run installs
+        # its own (a checkpoint, then a stop) the default applies
+        import pycolmap  # noqa: F401
+
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         overrides = list(a.overrides)
         reference, base = None, None
