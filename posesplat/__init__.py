@@ -7,6 +7,26 @@ Also public: ``demo_config``, ``make_demo`` (the demo scene), ``load_model`` and
 ``psnr`` (scoring), ``notebook_show`` (a Rerun recording inline).
 """
 
+
+
+def _load_pycolmap_keeping_sigterm() -> None:
+    """pycolmap's glog installs, on import, a SIGTERM handler that prints a native crash report
+    (and can deadlock in malloc doing so): load it first, SIGTERM held back, and put back what
+    SIGTERM did before (Python's default, or the program's own handler)."""
+    import signal
+
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    try:
+        previous = signal.getsignal(signal.SIGTERM)
+        import pycolmap  # noqa: F401
+
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+
+
+_load_pycolmap_keeping_sigterm()
+
 from .app import Result, refine
 from .config import load_config
 from .render import get_num_threads, render, render_jvp, set_num_threads

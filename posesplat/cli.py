@@ -99,6 +99,25 @@ def _print_comparison(report: dict) -> None:
 
 
 def main_refine(argv: Sequence[str]) -> int:
+    try:
+        _sigterm_as_interrupt()
+        return _main_refine(argv)
+    except KeyboardInterrupt:  # a stop before _main_refine's own handling began
+        if os.environ.get("RANK", "0") == "0":
+            print("refine-cameras: interrupted; no output was written", file=sys.stderr)
+        return _signal_status()
+
+
+def _sigterm_as_interrupt() -> None:
+    """Until the run installs its own handler (a checkpoint, then a stop), SIGTERM is SIGINT's
+    one line; a worker the launcher stops (once another failed) ends quietly, rank 0 saying what
+    went wrong. (pycolmap, whose glog handler would print a native crash report, was loaded by
+    ``import posesplat`` with SIGTERM's handler kept.)"""
+    quiet_worker = os.environ.get(LOCAL_WORKERS_ENV) == "1"
+    signal.signal(signal.SIGTERM, signal.SIG_DFL if quiet_worker else _interrupt)
+
+
+def _main_refine(argv: Sequence[str]) -> int:
     from .config import apply_overrides, load_config
     from .refiner import Interrupted
 
@@ -110,13 +129,6 @@ def main_refine(argv: Sequence[str]) -> int:
         p.error(f"--workers must be >= 1, got {a.workers}")
     if a.workers > 1 and "WORLD_SIZE" not in os.environ:
         return launch_workers(a.workers, ["refine", *argv])
-    if os.environ.get(LOCAL_WORKERS_ENV) == "1":
-        # a worker the launcher stops (SIGTERM, once another failed) ends quietly: pycolmap's glog
-        # installs a handler that prints a native crash report on import; until the run installs
-        # its own (a checkpoint, then a stop) the default applies
-        import pycolmap  # noqa: F401
-
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         overrides = list(a.overrides)
         reference, base = None, None
@@ -179,6 +191,12 @@ def _says_errors(e: BaseException) -> bool:
 
     return (os.environ.get(LOCAL_WORKERS_ENV) != "1" or os.environ.get("RANK", "0") == "0"
             or isinstance(e, WorkerLost))
+
+
+def _interrupt(signum, frame) -> None:
+    """A stop signal before the run handles its own: as Ctrl-C (nothing written, one line)."""
+    received_signals.append(signum)
+    raise KeyboardInterrupt
 
 
 def _signal_status() -> int:

@@ -363,3 +363,22 @@ def test_fuzzed_model_files_never_crash(demo, text_model, tmp_path):
     done = lines[-1].split()
     assert done[0] == "DONE" and int(done[1]) == FUZZ_CASES
     assert int(done[2]) > 0 and int(done[3]) > 0, "no mutated model loaded: the fuzz tests nothing but refusals"
+
+
+def test_sigterm_keeps_the_programs_own_handler_after_pycolmap_loads(tmp_path):
+    """pycolmap's glog installs a SIGTERM handler on import that prints a native crash report (and
+    can deadlock in malloc): posesplat loads pycolmap first and puts back what SIGTERM did, so a
+    program's own handler still runs, and an uncaught SIGTERM ends the process without a word."""
+    root = Path(__file__).resolve().parents[1]
+    own = ("import os, signal, sys\n"
+           "signal.signal(signal.SIGTERM, lambda *a: (print('own handler'), sys.exit(7)))\n"
+           "import posesplat.scene\n"
+           "os.kill(os.getpid(), signal.SIGTERM)\n"
+           "signal.pause()\n")
+    r = subprocess.run([sys.executable, "-c", own], cwd=root, capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, PYTHONPATH=str(root)))
+    assert r.returncode == 7 and r.stdout.strip() == "own handler" and "Aborted" not in r.stderr, r.stderr[-2000:]
+    default = "import os, signal, posesplat.scene\nos.kill(os.getpid(), signal.SIGTERM)\nsignal.pause()\n"
+    r = subprocess.run([sys.executable, "-c", default], cwd=root, capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, PYTHONPATH=str(root)))
+    assert r.returncode == -signal.SIGTERM and r.stderr == "", r.stderr[-2000:]
