@@ -176,10 +176,6 @@ def _main_refine(argv: Sequence[str]) -> int:
             raise
         if _says_errors(e):
             print(f"refine-cameras: error: {e}", file=sys.stderr)
-        if os.environ.get(LOCAL_WORKERS_ENV) == "1":
-            # the launcher stops the other workers with SIGTERM as soon as one fails: one that is
-            # exiting too then ends quietly, not in a native library's crash report
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
         return 2
 
 
