@@ -17,6 +17,7 @@ import argparse
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -176,7 +177,14 @@ def _main_refine(argv: Sequence[str]) -> int:
             raise
         if _says_errors(e):
             print(f"refine-cameras: error: {e}", file=sys.stderr)
+        elif os.environ.get(LOCAL_WORKERS_ENV) == "1":
+            # rank 0 fails on the same input and says why; exiting first would make the launcher
+            # stop rank 0 before it does. It stops this one (SIGTERM, quietly) once rank 0 exits
+            time.sleep(LOCAL_WORKER_ERROR_WAIT_S)
         return 2
+
+
+LOCAL_WORKER_ERROR_WAIT_S = 30.0  # the most a silent worker waits for rank 0 to end the job
 
 
 def _says_errors(e: BaseException) -> bool:
