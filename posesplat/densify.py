@@ -22,6 +22,7 @@ from typing import Dict, Optional, Tuple
 
 import torch
 
+from .adam import Optimizer
 from .gaussians import (
     PARAM_NAMES,
     Splats,
@@ -44,7 +45,7 @@ class Strategy:
     def after_backward(self, splats: Splats, out: RenderOutput, image_size: Tuple[int, int]) -> None:
         pass
 
-    def densify(self, splats: Splats, optimizer: Optional[torch.optim.Optimizer], step: int,
+    def densify(self, splats: Splats, optimizer: Optional[Optimizer], step: int,
                 scene_scale: float) -> Optional[Dict[str, int]]:
         return None
 
@@ -171,7 +172,7 @@ class Densifier(Strategy):
         return self.grad_accum / self.count.clamp_min(1).to(torch.float64)
 
     # ---------------------------------------------------------------- the step
-    def step(self, splats: Splats, optimizer: Optional[torch.optim.Optimizer], scene_scale: float,
+    def step(self, splats: Splats, optimizer: Optional[Optimizer], scene_scale: float,
              *, densify: bool = True, prune_screen: bool = True) -> Dict[str, int]:
         """Clone, split and prune, then reset the statistics. Returns counts of what happened.
 
@@ -257,7 +258,7 @@ class Densifier(Strategy):
     def after_backward(self, splats: Splats, out: RenderOutput, image_size: Tuple[int, int]) -> None:
         self.update(out, grad_scale=0.5 * max(image_size))  # NDC units, as 3DGS
 
-    def densify(self, splats: Splats, optimizer: Optional[torch.optim.Optimizer], step: int,
+    def densify(self, splats: Splats, optimizer: Optional[Optimizer], step: int,
                 scene_scale: float) -> Dict[str, int]:
         stats = self.step(splats, optimizer, scene_scale)
         if self.opacity_reset_every and step % self.opacity_reset_every == 0:
@@ -289,12 +290,12 @@ class Densifier(Strategy):
         self.max_radii = state["max_radii"]
         self.image_size = tuple(state["image_size"]) if state["image_size"] else None
 
-    def prune(self, splats: Splats, optimizer: Optional[torch.optim.Optimizer], scene_scale: float,
+    def prune(self, splats: Splats, optimizer: Optional[Optimizer], scene_scale: float,
               *, prune_screen: bool = True) -> Dict[str, int]:
         """Only the pruning part of ``step``."""
         return self.step(splats, optimizer, scene_scale, densify=False, prune_screen=prune_screen)
 
-    def reset_opacity(self, splats: Splats, optimizer: Optional[torch.optim.Optimizer],
+    def reset_opacity(self, splats: Splats, optimizer: Optional[Optimizer],
                       value: float = 0.01) -> None:
         """opacity = min(opacity, value) and the logits' Adam state zeroed (3DGS, every 3000 steps)."""
         reset_opacity(splats, optimizer, value)
@@ -336,7 +337,7 @@ class MCMCDensifier(Strategy):
     def loss_term(self, splats: Splats) -> torch.Tensor:
         return self.regularizer(splats)
 
-    def densify(self, splats: Splats, optimizer: Optional[torch.optim.Optimizer], step: int,
+    def densify(self, splats: Splats, optimizer: Optional[Optimizer], step: int,
                 scene_scale: float) -> Dict[str, int]:
         return self.step(splats, optimizer)
 
@@ -381,7 +382,7 @@ class MCMCDensifier(Strategy):
             zero_optimizer_rows(optimizer, getattr(splats, name), src)
         return logits, log_s
 
-    def step(self, splats: Splats, optimizer: Optional[torch.optim.Optimizer]) -> Dict[str, int]:
+    def step(self, splats: Splats, optimizer: Optional[Optimizer]) -> Dict[str, int]:
         n = len(splats)
         with torch.no_grad():
             opac = splats.opacities.detach()

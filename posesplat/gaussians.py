@@ -50,6 +50,7 @@ import plyfile
 import torch
 from torch import nn
 
+from .adam import Optimizer
 from .atomic import atomic_file
 from .conventions import SH_C0
 from .geometry import quat_to_rotmat  # noqa: F401  (re-exported: posesplat.gaussians.quat_to_rotmat)
@@ -291,7 +292,7 @@ def exponential_lr(step: int, lr_init: float, lr_final: float, max_steps: int) -
 
 
 # -------------------------------------------------------------------- editing with the optimiser
-def _find_in_optimizer(optimizer: torch.optim.Optimizer, param: torch.Tensor):
+def _find_in_optimizer(optimizer: Optimizer, param: torch.Tensor):
     for group in optimizer.param_groups:
         for i, p in enumerate(group["params"]):
             if p is param:
@@ -299,13 +300,13 @@ def _find_in_optimizer(optimizer: torch.optim.Optimizer, param: torch.Tensor):
     return None, None
 
 
-def edit_splats(splats: Splats, optimizer: Optional[torch.optim.Optimizer],
+def edit_splats(splats: Splats, optimizer: Optional[Optimizer],
                 keep: torch.Tensor, new: Optional[Mapping[str, torch.Tensor]] = None) -> None:
     """Replace every parameter ``p`` by ``cat(p[keep], new[name])``, carrying the optimiser state.
 
     Args:
         splats: edited in place (its ``nn.Parameter`` objects are replaced).
-        optimizer: any optimiser over (some of) the splat parameters, e.g. torch.optim.Adam, or None.
+        optimizer: any optimiser over (some of) the splat parameters, posesplat.adam.Adam or torch.optim.Adam, or None.
             Each replaced parameter takes the old one's slot in its param group; state tensors
             shaped like the parameter (``exp_avg``, ``exp_avg_sq``, ``max_exp_avg_sq``) keep the rows
             ``keep`` and get zero rows for the new Gaussians; other state (``step``) is kept.
@@ -349,7 +350,7 @@ def edit_splats(splats: Splats, optimizer: Optional[torch.optim.Optimizer],
         setattr(splats, name, param)
 
 
-def zero_optimizer_rows(optimizer: Optional[torch.optim.Optimizer], param: torch.Tensor,
+def zero_optimizer_rows(optimizer: Optional[Optimizer], param: torch.Tensor,
                      rows: Optional[torch.Tensor] = None) -> None:
     if optimizer is None:
         return
@@ -364,7 +365,7 @@ def zero_optimizer_rows(optimizer: Optional[torch.optim.Optimizer], param: torch
                 v[rows] = 0
 
 
-def reset_opacity(splats: Splats, optimizer: Optional[torch.optim.Optimizer], value: float = 0.01) -> None:
+def reset_opacity(splats: Splats, optimizer: Optional[Optimizer], value: float = 0.01) -> None:
     """3DGS's opacity reset: opacity = min(opacity, value); the logits' optimiser state is zeroed.
 
     The parameter is edited in place (same tensor object), so no optimiser surgery is needed.

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .adam import Adam
 from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
 from .config import Config
 from .densify import make_strategy
@@ -179,13 +180,13 @@ class Refiner:
         # a long momentum averages their per-image gradients over ~an epoch before stepping
         betas = {"pose": (0.9, 0.999), "focal": (c.intrinsics_momentum, 0.999), "pp": (c.intrinsics_momentum, 0.999)}
         groups = [dict(g, lr=cam_lr[g["name"]], betas=betas[g["name"]]) for g in self.cams.param_groups()]
-        self.cam_opt = torch.optim.Adam(groups) if groups else None
+        self.cam_opt = Adam(groups) if groups else None
         self.cam_base_lrs = [g["lr"] for g in groups]
         self.exposure = None
         if cfg.optim.exposure:
             n = len(scene)
             self.exposure = torch.zeros(n, 3, 4, dtype=torch.float32, requires_grad=True)  # delta of [A|b]
-            self.exp_opt = torch.optim.Adam([self.exposure], lr=1e-3)
+            self.exp_opt = Adam([self.exposure], lr=1e-3)
         self.densifier = make_strategy(s, self.gen)
         self._weight_cache: dict = {}  # (camera id, pyramid factor) -> the loss's pixel weights
         self.track_term = (TrackTerm(scene.reconstruction, [im.image_id for im in scene.images])
@@ -245,14 +246,14 @@ class Refiner:
         self.opt = self._splat_optimizer()
         self.densifier.restart(len(self.splats))
 
-    def _splat_optimizer(self) -> torch.optim.Adam:
+    def _splat_optimizer(self) -> Adam:
         s = self.cfg.splats
         lrs = {"means": s.lr_means, "log_scales": s.lr_scales, "quats": s.lr_quats,
                "opacity_logits": s.lr_opacity, "sh0": s.lr_sh0, "shN": s.lr_shN}
         groups = self.splats.param_groups(lrs, self.scene_scale)
         if s.learn_background:
             groups.append({"params": [self.background], "lr": 1e-2, "name": "background"})
-        return torch.optim.Adam(groups, eps=1e-15)
+        return Adam(groups, eps=1e-15)
 
     # --- one view ----------------------------------------------------------------------------
     def target_image(self, index: int, factor: int) -> torch.Tensor:
@@ -388,7 +389,7 @@ class Refiner:
         info["gaussians"] = len(self.splats)
         return info
 
-    def step_cameras(self, opt: torch.optim.Optimizer, step: int) -> bool:
+    def step_cameras(self, opt: Adam, step: int) -> bool:
         """One camera optimiser step; images it throws behind the scene are put back (False). The
         intrinsics of cameras seen by one image hold still while ``_lone_held``."""
         before = self.cams.pose_delta.detach().clone()

@@ -22,6 +22,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
+from .adam import Adam
 from .cameras import rotation_angle_deg
 from .gauge import camera_similarity
 from .gaussians import active_sh_degree
@@ -193,7 +194,7 @@ class CameraPolish(Stage):
                   for g in r.cam_opt.param_groups if c.polish_intrinsics or g["name"] == "pose"]
         if not groups:
             return
-        opt = torch.optim.Adam(groups)
+        opt = Adam(groups)
         base = [g["lr"] for g in opt.param_groups]
         held = [p for p in [*r.splats.parameters(), r.background] if p.requires_grad]
         for p in held:
