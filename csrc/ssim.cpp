@@ -1,6 +1,7 @@
 #include "ssim.h"
 
 #include <cmath>
+#include <memory>
 #include <vector>
 
 #include "threads.h"
@@ -46,17 +47,40 @@ struct Adjoint {
   }
 };
 
-// out[c] = sum_k w[k] in[reflect(c + k - R)] along a row of W pixels of C channels (flat index
-// c * C + ch). In the interior the taps are plain offsets: a loop over the row that vectorises.
-void blur_row(const double* in, double* out, int64_t W, int64_t C, const Window& win) {
-  const int64_t n = W * C;
-  for (int64_t j = 0; j < n; ++j) out[j] = 0;
-  const int64_t lo = std::min<int64_t>(kR, W), hi = std::max<int64_t>(lo, W - kR);
-  for (int k = 0; k < kSsimWindow; ++k) {
-    const double w = win.w[k];
-    const int64_t off = (k - kR) * C;
-    for (int64_t j = lo * C; j < hi * C; ++j) out[j] += w * in[j + off];
+// out[j] = sum_k w[k] src_k[j] for j in [j0, j1), summed in k order from 0 (the order every
+// filter here keeps, so that the result does not depend on how a loop is arranged): each output
+// is accumulated in a register, the taps unrolled, the loop over j vectorised.
+inline void taps(const double* const* src, const double* w, double* out, int64_t j0, int64_t j1) {
+  const double *s0 = src[0], *s1 = src[1], *s2 = src[2], *s3 = src[3], *s4 = src[4], *s5 = src[5],
+               *s6 = src[6], *s7 = src[7], *s8 = src[8], *s9 = src[9], *s10 = src[10];
+  const double w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3], w4 = w[4], w5 = w[5], w6 = w[6], w7 = w[7],
+               w8 = w[8], w9 = w[9], w10 = w[10];
+#pragma omp simd
+  for (int64_t j = j0; j < j1; ++j) {
+    double acc = 0;
+    acc += w0 * s0[j];
+    acc += w1 * s1[j];
+    acc += w2 * s2[j];
+    acc += w3 * s3[j];
+    acc += w4 * s4[j];
+    acc += w5 * s5[j];
+    acc += w6 * s6[j];
+    acc += w7 * s7[j];
+    acc += w8 * s8[j];
+    acc += w9 * s9[j];
+    acc += w10 * s10[j];
+    out[j] = acc;
   }
+}
+static_assert(kSsimWindow == 11, "taps() is unrolled for an 11-tap window");
+
+// out[c] = sum_k w[k] in[reflect(c + k - R)] along a row of W pixels of C channels (flat index
+// c * C + ch).
+void blur_row(const double* in, double* out, int64_t W, int64_t C, const Window& win) {
+  const int64_t lo = std::min<int64_t>(kR, W), hi = std::max<int64_t>(lo, W - kR);
+  const double* src[kSsimWindow];
+  for (int k = 0; k < kSsimWindow; ++k) src[k] = in + (k - kR) * C;
+  taps(src, win.w, out, lo * C, hi * C);
   for (int64_t c = 0; c < W; ++c) {
     if (c >= lo && c < hi) continue;
     for (int64_t ch = 0; ch < C; ++ch) {
@@ -67,15 +91,19 @@ void blur_row(const double* in, double* out, int64_t W, int64_t C, const Window&
   }
 }
 
+// A scratch buffer without the zeroing (and first-touch faults) of a fresh std::vector per call;
+// every element is written before it is read.
+inline std::unique_ptr<double[]> scratch(size_t n) { return std::unique_ptr<double[]>(new double[n]); }
+
 }  // namespace
 
 template <typename T>
 void ssim_forward(const T* x, const T* y, int64_t H, int64_t W, int64_t C, T* map, T* moments) {
   const Window win;
   const int64_t n = W * C, plane = H * n;
-  std::vector<double> horiz(size_t(5) * plane);  // the 5 moments blurred along the rows
+  const auto horiz = scratch(size_t(5) * plane);  // the 5 moments blurred along the rows
   parallel_for(H, kRows, [&](int64_t b, int64_t e) {
-    std::vector<double> q(size_t(5) * n);
+    const auto q = scratch(size_t(5) * n);
     for (int64_t r = b; r < e; ++r) {
       const T* xr = x + r * n;
       const T* yr = y + r * n;
@@ -87,20 +115,17 @@ void ssim_forward(const T* x, const T* y, int64_t H, int64_t W, int64_t C, T* ma
         q[3 * n + j] = bb * bb;
         q[4 * n + j] = a * bb;
       }
-      for (int m = 0; m < 5; ++m) blur_row(q.data() + m * n, horiz.data() + m * plane + r * n, W, C, win);
+      for (int m = 0; m < 5; ++m) blur_row(q.get() + m * n, horiz.get() + m * plane + r * n, W, C, win);
     }
   });
   parallel_for(H, kRows, [&](int64_t b, int64_t e) {
-    std::vector<double> v(size_t(5) * n);
+    const auto v = scratch(size_t(5) * n);
+    const double* src[kSsimWindow];
     for (int64_t r = b; r < e; ++r) {
       for (int m = 0; m < 5; ++m) {
-        double* out = v.data() + m * n;
-        for (int64_t j = 0; j < n; ++j) out[j] = 0;
-        for (int k = 0; k < kSsimWindow; ++k) {
-          const double w = win.w[k];
-          const double* src = horiz.data() + m * plane + reflect(r + k - kR, H) * n;
-          for (int64_t j = 0; j < n; ++j) out[j] += w * src[j];
-        }
+        double* out = v.get() + m * n;
+        for (int k = 0; k < kSsimWindow; ++k) src[k] = horiz.get() + m * plane + reflect(r + k - kR, H) * n;
+        taps(src, win.w, out, 0, n);
         T* dst = moments + m * plane + r * n;
         for (int64_t j = 0; j < n; ++j) dst[j] = T(out[j]);
       }
@@ -121,7 +146,9 @@ void ssim_backward(const T* x, const T* y, int64_t H, int64_t W, int64_t C, cons
   const Window win;
   const int64_t n = W * C, plane = H * n;
   // d map / d (blurred x, blurred x^2, blurred xy) at each pixel, times dL/dmap
-  std::vector<double> gm(size_t(3) * plane), gv(size_t(3) * plane);
+  const auto gm_buf = scratch(size_t(3) * plane), gv_buf = scratch(size_t(3) * plane);
+  double* const gm = gm_buf.get();
+  double* const gv = gv_buf.get();
   parallel_for(H, kRows, [&](int64_t b, int64_t e) {
     for (int64_t p = b * n; p < e * n; ++p) {
       const double mu1 = moments[p], mu2 = moments[plane + p];
@@ -140,11 +167,18 @@ void ssim_backward(const T* x, const T* y, int64_t H, int64_t W, int64_t C, cons
   parallel_for(H, kRows, [&](int64_t b, int64_t e) {
     for (int64_t i = b; i < e; ++i)
       for (int m = 0; m < 3; ++m) {
-        double* out = gv.data() + m * plane + i * n;
+        double* out = gv + m * plane + i * n;
+        const int64_t s0 = av.start[i], taken = av.start[i + 1] - s0;
+        if (taken == kSsimWindow) {  // every row but those near the edges: 11 rows, 11 weights
+          const double* src[kSsimWindow];
+          for (int k = 0; k < kSsimWindow; ++k) src[k] = gm + m * plane + av.source[s0 + k] * n;
+          taps(src, av.weight.data() + s0, out, 0, n);
+          continue;
+        }
         for (int64_t j = 0; j < n; ++j) out[j] = 0;
-        for (int64_t s = av.start[i]; s < av.start[i + 1]; ++s) {
+        for (int64_t s = s0; s < s0 + taken; ++s) {
           const double w = av.weight[s];
-          const double* src = gm.data() + m * plane + av.source[s] * n;
+          const double* src = gm + m * plane + av.source[s] * n;
           for (int64_t j = 0; j < n; ++j) out[j] += w * src[j];
         }
       }
@@ -152,18 +186,15 @@ void ssim_backward(const T* x, const T* y, int64_t H, int64_t W, int64_t C, cons
   // the horizontal filter's adjoint (the symmetric filter itself away from the edges), then the
   // chain through x, x^2 and xy
   parallel_for(H, kRows, [&](int64_t b, int64_t e) {
-    std::vector<double> h(size_t(3) * n);
+    const auto h = scratch(size_t(3) * n);
     const int64_t lo = std::min<int64_t>(2 * kR, W), hi = std::max<int64_t>(lo, W - 2 * kR);
+    const double* src[kSsimWindow];
     for (int64_t r = b; r < e; ++r) {
       for (int m = 0; m < 3; ++m) {
-        const double* in = gv.data() + m * plane + r * n;
-        double* out = h.data() + m * n;
-        for (int64_t j = 0; j < n; ++j) out[j] = 0;
-        for (int k = 0; k < kSsimWindow; ++k) {
-          const double w = win.w[k];
-          const int64_t off = (kR - k) * C;
-          for (int64_t j = lo * C; j < hi * C; ++j) out[j] += w * in[j + off];
-        }
+        const double* in = gv + m * plane + r * n;
+        double* out = h.get() + m * n;
+        for (int k = 0; k < kSsimWindow; ++k) src[k] = in + (kR - k) * C;
+        taps(src, win.w, out, lo * C, hi * C);
         for (int64_t c = 0; c < W; ++c) {
           if (c >= lo && c < hi) continue;
           for (int64_t ch = 0; ch < C; ++ch) {
