@@ -5,6 +5,14 @@ For 648x420 and 1296x840: forward and forward+backward milliseconds (median of -
 second (in the tile lists and blended), the speed-up from 1 to 2 threads, and the same figures for
 posesplat.reference measured in the same run, with the ratio. Loss: sum of the image.
 
+The arithmetic bound: each evaluated (pixel, Gaussian) pair costs the vector lane operations
+counted in csrc/rasterize.cpp's ``forward_chunk`` (OPS_PER_PAIR["forward"]) and, in the backward,
+``backward_chunk``'s replay and gradients (OPS_PER_PAIR["backward"]); the bound is their total over
+the pairs evaluated, at the machine's float rate measured in the same run: a float32 matmul's
+GFLOP/s at the same thread count, halved because the kernels are built without FMA contraction
+(``-ffp-contract=off``: one operation per instruction where the matmul's FMA counts two). It
+leaves out the projection, the binning and all memory traffic, so no run reaches it.
+
 usage: python benchmarks/raster.py [--runs 7] [--ref-runs 2] [--no-reference] [--scene PATH.npz]
 """
 
@@ -22,11 +30,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import posesplat
-from posesplat import reference
-from posesplat.environment import describe
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the checkout this script lies in, not another installed copy
+
+import posesplat  # noqa: E402
+from posesplat import reference  # noqa: E402
+from posesplat.environment import describe  # noqa: E402
+from refine_speed import calibration  # noqa: E402  (benchmarks/, beside this script)
+
+# operations per lane (one evaluated pair), counted in csrc/rasterize.cpp (docs/speed.md lists them)
+OPS_PER_PAIR = {"forward": 59, "backward": 114}
 BUILDER = ROOT.parent / "shared" / "bench" / "garden_init.py"
 
 
@@ -89,6 +102,17 @@ def tile_stats(args_fwd) -> dict:
             "pairs_evaluated": int(n_eval), "pairs_blended": int(n_blend)}
 
 
+def arithmetic_bound(pairs_evaluated: int, m: dict, threads: int) -> dict:
+    """The compositing's arithmetic bound (module docstring) at ``threads``, and each measured
+    time as a multiple of it."""
+    rate = calibration(threads)["gflops"] / 2 * 1e9  # operations per second without FMA
+    torch.set_num_threads(1)  # as main() has it: the calibration set torch's threads
+    fwd = OPS_PER_PAIR["forward"] * pairs_evaluated / rate * 1e3
+    both = (OPS_PER_PAIR["forward"] + OPS_PER_PAIR["backward"]) * pairs_evaluated / rate * 1e3
+    return {"calibration_gflops": 2 * rate / 1e9, "bound_forward_ms": fwd, "bound_forward_backward_ms": both,
+            "forward_over_bound": m["forward_ms"] / fwd, "forward_backward_over_bound": m["forward_backward_ms"] / both}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=7)
@@ -110,6 +134,7 @@ def main() -> None:
             m["blended_pairs_per_s_forward"] = res["pairs_blended"] / (m["forward_ms"] / 1e3)
             m["tile_pairs_per_s_forward"] = res["tile_entries"] * 256 / (m["forward_ms"] / 1e3)
             m["blended_pairs_per_s_forward_backward"] = res["pairs_blended"] / (m["forward_backward_ms"] / 1e3)
+            m.update(arithmetic_bound(res["pairs_evaluated"], m, threads))
             res[f"posesplat_{threads}_threads"] = m
         posesplat.set_num_threads(old)
         one, two = res["posesplat_1_threads"], res["posesplat_2_threads"]

@@ -16,8 +16,8 @@ What the rest of posesplat relies on, as with torch's: ``param_groups`` (dicts w
 >>> opt = Adam([{"params": [p], "lr": 0.1, "name": "x"}])
 >>> p.grad = torch.tensor([1.0, -1.0])
 >>> opt.step()
->>> p.detach().tolist()
-[0.8999999761581421, 1.100000023841858]
+>>> [round(v, 6) for v in p.detach().tolist()]  # the first step moves each entry by lr
+[0.9, 1.1]
 """
 
 from __future__ import annotations

@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import errno
-import io
 import json
 import os
 import re
@@ -36,9 +35,12 @@ except ImportError:  # pragma: no cover - not POSIX: no folder locks
     fcntl = None
 
 from .atomic import temp_dir, write_atomic
+from .checkpoint import checkpoint_path, load_checkpoint, save_checkpoint, tmp_path
+from .checkpoint import free_bytes as _free_bytes
 from .environment import describe
-from .errors import DiskFullError, InputError, not_a_regular_file
+from .errors import DiskFullError, InputError
 from .log import logger as log
+from .report import SCHEMA_VERSION, Report
 
 __all__ = ["refine", "Result", "SCHEMA_VERSION", "DEMO_OVERRIDES", "demo_config", "run_refine", "launch_workers", "write_model", "checkpoint_path", "demo_scene", "is_user_error",
            "write_json", "received_signals", "check_out"]
@@ -71,51 +73,7 @@ def demo_config():
     return apply_overrides(load_config(None), DEMO_OVERRIDES)
 
 
-def checkpoint_path(out: Path) -> Path:
-    return out.with_name(out.name + ".checkpoint.pt")
-
-
 _NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
-
-
-def _free_bytes(folder: Path) -> Optional[int]:
-    try:
-        return shutil.disk_usage(folder).free
-    except OSError:
-        return None
-
-
-def _save_checkpoint(path: Path, refiner, cfg_dict: dict) -> None:
-    """Write the checkpoint to ``path`` atomically: in full to ``path.tmp``, then renamed over the
-    last one. Where it does not fit, the partial ``.tmp`` goes, the last good checkpoint stays and
-    `DiskFullError` says how big it is."""
-    import torch
-
-    buf = io.BytesIO()  # serialised first: its size is known, and a full disk shows as OSError
-    torch.save({"config": cfg_dict, "refiner": refiner.resume_state()}, buf)
-    data = buf.getbuffer()
-    try:
-        write_atomic(path, data, tmp=path.with_name(path.name + ".tmp"))  # a fixed name: _clear_stale finds it
-    except OSError as e:
-        if e.errno in _NO_SPACE:
-            raise DiskFullError(path, "the checkpoint", len(data), _free_bytes(path.parent)) from None
-        raise
-
-
-def _load_checkpoint(path: Path, cfg_dict: dict) -> dict:
-    import torch
-
-    why = not_a_regular_file(path)
-    if why is not None:
-        raise InputError(path, "no checkpoint to resume from" if why == "does not exist" else why)
-    try:
-        ck = torch.load(path, weights_only=True)  # never unpickles arbitrary objects
-    except Exception as e:
-        raise InputError(path, f"cannot read the checkpoint ({type(e).__name__})") from None
-    if ck.get("config") != cfg_dict:
-        raise InputError(path, "the checkpoint was written with another configuration; resume with the same "
-                               "--config and --set options")
-    return ck["refiner"]
 
 
 def check_out(out: Path, inputs: Sequence[tuple[str, Path]] = ()) -> Path:
@@ -247,7 +205,7 @@ def _clear_stale(out: Path, parent: Path) -> None:
         raise InputError(out, f"another run (pid {live[0]}) is writing this output folder now; wait for it "
                               "to end or choose another --out")
     ckpt = checkpoint_path(out.resolve())
-    ckpt.with_name(ckpt.name + ".tmp").unlink(missing_ok=True)  # nobody writes it: a killed run's
+    tmp_path(ckpt).unlink(missing_ok=True)  # nobody writes it: a killed run's
 
 
 def _discard(stage: Optional[Path], made: list[Path]) -> None:
@@ -299,11 +257,11 @@ def _progress(cfg, quiet: bool):
 
 def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False, rerun: bool = True,
                rerun_live: Optional[Sequence[str]] = None, reference: Optional[Path] = None,
-               resume: bool = False) -> dict:
+               resume: bool = False) -> Optional[Report]:
     """Load, refine, write ``out/{sparse/0, splats.ply, report.json, config.yaml}``; returns the report.
 
     Under torchrun (WORLD_SIZE > 1) every rank refines (:mod:`posesplat.distributed`) and rank 0
-    alone writes; the other ranks return an empty report."""
+    alone writes; the other ranks return None."""
     from .distributed import World
 
     world = World.from_env()
@@ -366,7 +324,7 @@ def _load_scene(model: Path, images: Path, cfg):
     return scene, cfg
 
 
-def _run_worker(model: Path, images: Path, cfg, world, resume: bool) -> dict:
+def _run_worker(model: Path, images: Path, cfg, world, resume: bool) -> None:
     """A rank other than 0: the same refinement, nothing written (rank 0 checkpoints and writes)."""
     from .refiner import Refiner
 
@@ -389,7 +347,7 @@ def _run_worker(model: Path, images: Path, cfg, world, resume: bool) -> dict:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    return {}
+    return None
 
 
 def _run_main(model: Path, images: Path, out: Path, cfg, world, *, quiet: bool, rerun: bool,
@@ -443,10 +401,10 @@ def _run_main(model: Path, images: Path, out: Path, cfg, world, *, quiet: bool, 
                               on_phase=phase, world=world)
             ckpt, cfg_dict = checkpoint_path(out), to_dict(cfg)
             if resume:
-                refiner.load_state_dict(world.broadcast(_load_checkpoint(ckpt, cfg_dict)))
+                refiner.load_state_dict(world.broadcast(load_checkpoint(ckpt, cfg_dict)))
                 if bar is not None:
                     bar.update(refiner.step)
-            result = refiner.run(checkpoint=lambda r: _save_checkpoint(ckpt, r, cfg_dict))
+            result = refiner.run(checkpoint=lambda r: save_checkpoint(ckpt, r, cfg_dict))
             if bar is not None:
                 bar.close()
             if logger is not None:
@@ -455,12 +413,12 @@ def _run_main(model: Path, images: Path, out: Path, cfg, world, *, quiet: bool, 
             if logger is not None:
                 logger.close()
         if logger is not None:
-            result.report["time_s"]["logging"] = logger.time_s
+            result.report.time_s["logging"] = logger.time_s
         _log_stages(result.report)
 
         def stop_point():  # a SIGINT/SIGTERM while the outputs are written stops before the next one
             if refiner.stop_requested:
-                _save_checkpoint(ckpt, refiner, cfg_dict)  # the end of the steps: --resume writes them
+                save_checkpoint(ckpt, refiner, cfg_dict)  # the end of the steps: --resume writes them
                 raise Interrupted("stopped while writing the outputs")
 
         needed = _output_bytes(scene, result.splats)
@@ -479,26 +437,26 @@ def _run_main(model: Path, images: Path, out: Path, cfg, world, *, quiet: bool, 
             raise
         stop_point()
         report = result.report
-        report["input"] = {"model": str(model), "images": str(images), "format": scene.model_format,
-                           "num_images": len(scene), "num_cameras": len(scene.cameras)}
+        report.input = {"model": str(model), "images": str(images), "format": scene.model_format,
+                        "num_images": len(scene), "num_cameras": len(scene.cameras)}
         if reference is not None:
             from .metrics import pose_errors
 
             ref, _ = load_model(reference)
             inp, _ = load_model(model)
             outm, _ = load_model(stage / "sparse" / "0")
-            report["against_reference"] = {"reference": str(reference), "before": _summary(pose_errors(inp, ref)),
-                                           "after": _summary(pose_errors(outm, ref))}
-        report["time_s"]["total"] = time.perf_counter() - t_start
+            report.against_reference = {"reference": str(reference), "before": _summary(pose_errors(inp, ref)),
+                                        "after": _summary(pose_errors(outm, ref))}
+        report.time_s["total"] = time.perf_counter() - t_start
         import resource
 
-        report["environment"] = describe(cfg.optim.threads or os.cpu_count())
-        report["workers"] = world.size
+        report.environment = describe(cfg.optim.threads or os.cpu_count())
+        report.workers = world.size
         # ru_maxrss: kilobytes on Linux, bytes on macOS
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        report["peak_memory_mb"] = rss / (1 << 20 if sys.platform == "darwin" else 1 << 10)
+        report.peak_memory_mb = rss / (1 << 20 if sys.platform == "darwin" else 1 << 10)
         try:
-            write_json(stage / "report.json", report)
+            write_json(stage / "report.json", report.to_dict())
         except OSError as e:
             if e.errno in _NO_SPACE:
                 raise DiskFullError(out, "the outputs", needed, _free_bytes(stage)) from None
@@ -569,7 +527,7 @@ def _read_back(folder: Path, scene, needed: int, out: Path) -> None:
         raise InputError(out, "the refined model did not read back as written (a disk or file system error?)")
 
 
-def _log_stages(report: dict) -> None:
+def _log_stages(report: Report) -> None:
     """What each stage did, at DEBUG (``refine-cameras -v``)."""
     ka = (report.get("initial_ba") or {}).get("keypoints")
     if ka:
@@ -621,22 +579,19 @@ def write_model(rec, out: Path, fmt: str, inputs: Sequence[tuple[str, Path]] = (
 
 
 # --- the public entry point ------------------------------------------------------------------
-SCHEMA_VERSION = 1  # of Result.to_json() and report.json's layout
-
-
 @dataclasses.dataclass
 class Result:
     """What :func:`refine` gives back.
 
     ``model``: the refined ``pycolmap.Reconstruction`` (the input's ids, names, camera models and
     points); ``splats``: the fitted :class:`posesplat.gaussians.Splats`, in the model's frame;
-    ``report``: report.json's content (errors, losses, times; docs/usage.md); ``out``: the folder
-    the outputs were written to, or None.
+    ``report``: report.json's content, a :class:`posesplat.report.Report` (errors, losses, times;
+    docs/usage.md); ``out``: the folder the outputs were written to, or None.
     """
 
     model: object
     splats: object
-    report: dict
+    report: Report
     out: Optional[Path] = None
     schema_version: int = SCHEMA_VERSION
 
@@ -658,7 +613,7 @@ class Result:
         """The result without its model and splats (those are files): schema version, output folder
         and report."""
         return json.dumps({"schema_version": self.schema_version, "out": None if self.out is None else str(self.out),
-                           "report": self.report}, indent=1, default=float)
+                           "report": self.report.to_dict()}, indent=1, default=float)
 
 
 def refine(model: str | os.PathLike, images: str | os.PathLike, config=None, *, out: str | os.PathLike | None = None,

@@ -44,6 +44,7 @@ from .metrics import (
     with_cameras,
 )
 from .render import render, set_num_threads
+from .report import Report
 from .scene import Scene, points3d
 from .ssim import WINDOW as _SSIM_WINDOW
 from .ssim import ssim_map
@@ -68,7 +69,7 @@ class RefineResult:
     intrinsics: dict  # camera id -> refined (fx, fy, cx, cy) at full resolution
     splats: Splats  # in the same frame as the refined cameras
     background: torch.Tensor = None  # [3] the learned (or fixed) background colour
-    report: dict = field(default_factory=dict)
+    report: Report = field(default_factory=Report)
 
 
 def _weighted_mean(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -705,4 +706,4 @@ class Refiner:
                         "loss_after": _finite_mean([a for _, a in self.lm_costs])},
         }
         return RefineResult(viewmats=viewmats, intrinsics=intrinsics, splats=self.splats,
-                            background=self.background.detach().clone(), report=report)
+                            background=self.background.detach().clone(), report=Report(**report))

@@ -38,6 +38,9 @@ def test_refine_is_the_clis_run(demo, tmp_path):
     report = json.loads((tmp_path / "api" / "report.json").read_text())
     assert json.loads(res.to_json()) == {"schema_version": posesplat.app.SCHEMA_VERSION, "out": str(tmp_path / "api"),
                                          "report": report}
+    # report.json reads back into the typed report the run returned, field for field
+    assert posesplat.report.Report.from_dict(report) == res.report
+    assert res.report.time_s["total"] > 0 and res.report["gaussians"] == len(res.splats)
     # the model, splats and intrinsics are what the run wrote and reported
     assert sorted(res.model.reg_image_ids()) == sorted(im["image_id"] for im in report["images"])
     written = posesplat.gaussians.load_ply(tmp_path / "api" / "splats.ply")

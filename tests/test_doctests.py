@@ -7,7 +7,8 @@ import importlib
 
 import pytest
 
-MODULES = ["posesplat.app", "posesplat.atomic", "posesplat.render", "posesplat.scene", "posesplat.ssim"]
+MODULES = ["posesplat.adam", "posesplat.app", "posesplat.atomic", "posesplat.checkpoint", "posesplat.render", "posesplat.scene",
+           "posesplat.report", "posesplat.ssim"]
 
 
 @pytest.mark.parametrize("name", MODULES)
