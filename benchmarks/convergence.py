@@ -24,7 +24,8 @@ import time
 import numpy as np
 
 from posesplat.config import apply_overrides, load_config
-from posesplat.metrics import pose_errors, with_cameras
+from posesplat.metrics import pose_errors
+from posesplat.ba import with_cameras
 from posesplat.refiner import Refiner
 from posesplat.scene import Scene
 

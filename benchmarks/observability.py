@@ -43,8 +43,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from posesplat.metrics import (IntrinsicsFit, bundle_adjust, pose_errors, reprojection_errors, tracks_intrinsics,
-                               with_cameras)
+from posesplat.metrics import pose_errors
+from posesplat.ba import IntrinsicsFit, bundle_adjust, reprojection_errors, tracks_intrinsics, with_cameras
 from posesplat.scene import load_model, pinhole_intrinsics, set_pinhole_intrinsics
 
 ROOT = Path(__file__).resolve().parents[1]

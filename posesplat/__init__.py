@@ -34,7 +34,7 @@ from .render_output import RenderOutput
 
 # the helpers a walkthrough needs, imported on first use (``import posesplat`` stays light)
 _LAZY = {"demo_config": "app", "make_demo": "demo", "load_model": "io", "pinhole_intrinsics": "io",
-         "perturb": "metrics", "pose_errors": "metrics", "errors_markdown": "metrics", "psnr": "metrics",
+         "perturb": "perturbation", "pose_errors": "metrics", "errors_markdown": "metrics", "psnr": "metrics",
          "notebook_show": "viz"}
 
 __all__ = ["refine", "Result", "load_config", "render", "render_jvp", "RenderOutput", "set_num_threads",

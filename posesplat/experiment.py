@@ -2,7 +2,7 @@
 
 An experiment (``posesplat.config.load_experiment``) is the grid scenes x noise levels x seeds x
 variants. For each (scene, noise level, seed) the scene's model is perturbed
-(``posesplat.metrics.perturb`` with that seed; with ``points: retriangulate`` its points are then
+(``posesplat.perturbation.perturb`` with that seed; with ``points: retriangulate`` its points are then
 triangulated from the perturbed cameras) into::
 
     OUT/<scene>/<noise-tag>/seed<k>/noisy/          the perturbed model (same format as the input)
@@ -212,9 +212,9 @@ def _ensure_noisy(cell: Cell, models: _Models) -> bool:
 
 
 def perturbed_model(rec, noise, seed: int):
-    """:func:`posesplat.metrics.perturb` of ``rec`` at a :class:`NoiseSpec` level, its points then
+    """:func:`posesplat.perturbation.perturb` of ``rec`` at a :class:`NoiseSpec` level, its points then
     re-triangulated from the perturbed cameras if ``noise.points`` says so."""
-    from .metrics import perturb
+    from .perturbation import perturb
     from .tracks import retriangulated
 
     noisy = perturb(rec, noise.rot_deg, noise.trans, noise.focal, noise.pp, seed)

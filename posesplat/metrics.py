@@ -1,9 +1,10 @@
-"""Sim(3)-aligned pose errors, intrinsics errors, PSNR, synthetic perturbations, reprojection error.
+"""Scoring: Sim(3)-aligned pose errors, intrinsics errors, PSNR (perturbations: perturb.py;
+bundle adjustment and reprojection errors: ba.py).
 
 Definitions (used by the report and the benchmarks):
 
 - Scene size: the MEDIAN distance of the reference camera centres to their centroid
-  (:func:`scene_scale`); ``perturb`` uses the same quantity of the model it perturbs.
+  (:func:`scene_scale`); ``posesplat.perturb.perturb`` uses the same quantity of the model it perturbs.
 - Alignment: a similarity ``x_ref = s R x_pred + t`` fitted to the camera centres of the images
   both models share (matched by name), least squares (Umeyama; pycolmap's ``estimate_sim3d``).
 - Rotation error: the angle of ``R_ref (R_pred R^T)^T`` in degrees (the predicted world-to-camera
@@ -32,11 +33,7 @@ import torch
 
 from .cameras import rotation_angle_deg
 from .io import (
-    all_observations,
-    image_pose,
     pinhole_intrinsics,
-    set_image_pose,
-    set_pinhole_intrinsics,
 )
 
 __all__ = [
@@ -47,9 +44,6 @@ __all__ = [
     "camera_centers",
     "pose_errors",
     "psnr",
-    "perturb",
-    "reprojection_errors",
-    "mean_reprojection_error",
 ]
 
 
@@ -245,207 +239,6 @@ def psnr(a, b, max_val: float = 1.0, mask=None) -> float:
     if mse == 0:
         return float("inf")
     return 10.0 * math.log10(max_val**2 / mse)
-
-
-def _random_rotation(rng: np.random.Generator, sigma_deg: float) -> np.ndarray:
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    angle = math.radians(rng.normal(0.0, sigma_deg)) if sigma_deg > 0 else 0.0
-    return pycolmap.Rotation3d(axis * angle).matrix()
-
-
-def perturb(reconstruction: pycolmap.Reconstruction, rot_deg: float = 0.0, trans: float = 0.0,
-            focal: float = 0.0, pp: float = 0.0, seed: int = 0) -> pycolmap.Reconstruction:
-    """A perturbed copy of a reconstruction (the input is untouched), deterministic for ``seed``.
-
-    Per image (in image id order): the world-to-camera rotation is multiplied on the left by a
-    rotation of random axis and angle ~ N(0, rot_deg) degrees, about the camera centre; the centre
-    moves by N(0, (trans * r)^2) per axis, r = :func:`scene_scale` of the model's camera centres.
-    Per camera (in camera id order): fx, fy are multiplied by (1 + focal) (a fixed factor, e.g.
-    0.03 for +3%), and (cx, cy) moves by ``pp`` pixels in a random direction. Points3D are kept.
-    """
-    rng = np.random.default_rng(seed)
-    rec = pycolmap.Reconstruction(reconstruction)
-    ids = sorted(rec.reg_image_ids())
-    r = scene_scale(camera_centers(rec, ids)) if ids else 0.0
-    for iid in ids:
-        T = image_pose(rec, iid)
-        R, c = T[:3, :3], rec.image(iid).projection_center()
-        Rn = _random_rotation(rng, rot_deg) @ R
-        cn = c + rng.normal(0.0, trans * r, size=3) if trans > 0 else c
-        Tn = np.eye(4)
-        Tn[:3, :3] = Rn
-        Tn[:3, 3] = -Rn @ cn
-        set_image_pose(rec, iid, Tn)
-    for cid in sorted(rec.cameras):
-        cam = rec.camera(cid)
-        fx, fy, cx, cy = pinhole_intrinsics(cam)
-        phi = rng.uniform(0.0, 2 * math.pi)
-        set_pinhole_intrinsics(cam, fx * (1 + focal), fy * (1 + focal), cx + pp * math.cos(phi), cy + pp * math.sin(phi))
-    return rec
-
-
-def reprojection_errors(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | None = None,
-                        intrinsics: Mapping[int, object] | None = None) -> dict:
-    """Reprojection error of the model's own 3D points (tracks) under given cameras.
-
-    ``viewmats`` (image id -> T_cw) and ``intrinsics`` (camera id -> full-resolution
-    (fx, fy, cx, cy), written into the camera's own model, distortion kept) override the model's;
-    by default the model's own cameras are used. Each observation is projected with the full camera
-    model and compared with its stored keypoint. Returns ``{"mean", "median", "max",
-    "mean_per_point", "num_observations", "num_behind"}`` in pixels: ``mean`` is over observations,
-    ``mean_per_point`` averages each point's mean track error (COLMAP's
-    ``compute_mean_reprojection_error`` definition). Observations behind the camera are counted in
-    ``num_behind`` and left out.
-    """
-    viewmats = {int(k): v for k, v in (viewmats or {}).items()}
-    if intrinsics:
-        cams = {cid: _camera_copy(rec.camera(cid)) for cid in rec.cameras}
-        for cid, K in intrinsics.items():
-            set_pinhole_intrinsics(cams[int(cid)], *_pinhole4(K))
-    else:
-        cams = {cid: rec.camera(cid) for cid in rec.cameras}
-    errs, pids, behind = [], [], 0
-    for iid, (xyz, uv, pid) in all_observations(rec).items():
-        if len(xyz) == 0:
-            continue
-        T = viewmats.get(iid)
-        T = image_pose(rec, iid) if T is None else (T.detach().cpu().double().numpy() if isinstance(T, torch.Tensor) else np.asarray(T, dtype=np.float64))
-        pc = xyz @ T[:3, :3].T + T[:3, 3]
-        front = pc[:, 2] > 1e-12
-        behind += int((~front).sum())
-        proj = cams[rec.image(iid).camera_id].img_from_cam(np.ascontiguousarray(pc[front]), check_cheirality=False)
-        errs.append(np.linalg.norm(proj - uv[front], axis=1))
-        pids.append(pid[front])
-    e = np.concatenate(errs) if errs else np.zeros(0)
-    if len(e) == 0:
-        nan = float("nan")
-        return {"mean": nan, "median": nan, "max": nan, "mean_per_point": nan, "num_observations": 0,
-                "num_behind": behind}
-    _, inv, counts = np.unique(np.concatenate(pids), return_inverse=True, return_counts=True)
-    per_point = np.bincount(inv, weights=e) / counts
-    return {"mean": float(e.mean()), "median": float(np.median(e)), "max": float(e.max()),
-            "mean_per_point": float(per_point.mean()), "num_observations": int(len(e)), "num_behind": behind}
-
-
-def _pinhole4(K) -> np.ndarray:
-    """(fx, fy, cx, cy) as 4 float64 numbers, from a tensor or a sequence."""
-    K = K.detach().cpu().double().numpy() if isinstance(K, torch.Tensor) else np.asarray(K, dtype=np.float64)
-    return K.reshape(4)
-
-
-def _camera_copy(cam: pycolmap.Camera) -> pycolmap.Camera:
-    new = pycolmap.Camera.create_from_model_name(cam.camera_id, cam.model_name, 1.0, cam.width, cam.height)
-    new.params = np.array(cam.params, dtype=np.float64)
-    return new
-
-
-def with_cameras(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | None = None,
-                 intrinsics: Mapping[int, object] | None = None) -> pycolmap.Reconstruction:
-    """A copy of ``rec`` with some poses (image id -> T_cw) and pinhole intrinsics (camera id ->
-    full-resolution (fx, fy, cx, cy), distortion kept) replaced."""
-    from .io import set_image_pose
-
-    work = pycolmap.Reconstruction(rec)
-    for iid, T in (viewmats or {}).items():
-        set_image_pose(work, int(iid), T)
-    for cid, K in (intrinsics or {}).items():
-        set_pinhole_intrinsics(work.camera(int(cid)), *_pinhole4(K))
-    return work
-
-
-def _adjuster(work: pycolmap.Reconstruction, *, poses: bool, focal: bool, principal_point: bool, distortion: bool,
-              constant_images=(), constant_cameras=(), cauchy_px: float = 0.0) -> pycolmap.CeresBundleAdjuster:
-    """pycolmap's Ceres bundle adjuster of ``work`` in place, as :func:`bundle_adjust` describes."""
-    config = pycolmap.BundleAdjustmentConfig()
-    for iid in work.reg_image_ids():
-        config.add_image(iid)
-    for cid in work.cameras if not (focal or principal_point or distortion) else constant_cameras:
-        config.set_constant_cam_intrinsics(cid)
-    held = set(work.frames) if not poses else {work.image(iid).frame_id for iid in constant_images}
-    for fid in sorted(held):
-        config.set_constant_rig_from_world_pose(fid)
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length, options.refine_principal_point = focal, principal_point
-    options.refine_extra_params, options.refine_rig_from_world = distortion, poses
-    options.print_summary = False
-    options.ceres.solver_options.num_threads = 1
-    options.ceres.solver_options.max_num_iterations = 200
-    if cauchy_px > 0:
-        options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-        options.ceres.loss_function_scale = cauchy_px
-    return pycolmap.create_default_ceres_bundle_adjuster(options, config, work)
-
-
-def bundle_adjust(rec: pycolmap.Reconstruction, *, poses: bool, focal: bool = False, principal_point: bool = False,
-                  distortion: bool = False, constant_images=(), constant_cameras=(),
-                  cauchy_px: float = 0.0) -> pycolmap.Reconstruction:
-    """pycolmap's bundle adjustment of a copy of ``rec`` on its feature tracks: the 3D points always
-    move, the poses and intrinsics as asked (the rest held), never those of ``constant_images``
-    (image ids) and ``constant_cameras`` (camera ids). Squared residuals, or Cauchy's robust loss of
-    scale ``cauchy_px`` (px) where > 0. One solver thread: the same result on every machine."""
-    work = pycolmap.Reconstruction(rec)
-    _adjuster(work, poses=poses, focal=focal, principal_point=principal_point, distortion=distortion,
-              constant_images=constant_images, constant_cameras=constant_cameras, cauchy_px=cauchy_px).solve()
-    return work
-
-
-@dataclass
-class IntrinsicsFit:
-    """Where a camera's feature tracks put its intrinsics, and how tightly (statistically)."""
-    names: list[str]  # the fitted parameters, in pycolmap's order: e.g. ["fx", "fy", "cx", "cy"]
-    values: np.ndarray  # (P,) the bundle-adjusted values (pixels)
-    covariance: np.ndarray  # (P, P) their covariance (pixels^2), residual variance from the fit
-
-
-def tracks_intrinsics(rec: pycolmap.Reconstruction, *, distortion: bool = False,
-                      constant_cameras=()) -> tuple[pycolmap.Reconstruction, dict[int, IntrinsicsFit]]:
-    """A bundle adjustment of a copy of ``rec`` with poses, points, focal lengths and principal
-    points free (and the distortion if asked), and per camera id the covariance of its fitted
-    intrinsics (pycolmap's BA covariance, scaled by the residual variance sum(r^2) / (n - p)).
-    The intrinsics of ``constant_cameras`` (ids) are held and get no entry.
-
-    The covariance is statistical only: it assumes the camera model is right and the keypoint
-    errors independent, so it says how much the tracks could tell, not how wrong the model is.
-    Raises RuntimeError where pycolmap cannot estimate it (a gauge left free)."""
-    work = pycolmap.Reconstruction(rec)
-    adjuster = _adjuster(work, poses=True, focal=True, principal_point=True, distortion=distortion,
-                         constant_cameras=constant_cameras)
-    summary = adjuster.solve().ceres_summary
-    variance = 2.0 * summary.final_cost / max(summary.num_residuals - summary.num_effective_parameters, 1)
-    cov = pycolmap.estimate_ba_covariance(pycolmap.BACovarianceOptions(), work, adjuster)
-    if cov is None:
-        raise RuntimeError("pycolmap could not estimate the bundle adjustment's covariance")
-    fits = {}
-    held = {int(c) for c in constant_cameras}
-    for cid, cam in work.cameras.items():
-        if int(cid) in held:
-            continue
-        free = sorted(list(cam.focal_length_idxs()) + list(cam.principal_point_idxs())
-                      + (list(cam.extra_params_idxs()) if distortion else []))
-        names = [n.strip() for n in cam.params_info.split(",")]
-        C = cov.get_other_params_cov(cam.params)
-        if C is None or C.shape != (len(free), len(free)):
-            raise RuntimeError(f"no covariance for camera {cid}'s intrinsics")
-        fits[int(cid)] = IntrinsicsFit([names[i] for i in free], np.array(cam.params)[free], variance * C)
-    return work, fits
-
-
-def retriangulated_reprojection_errors(rec: pycolmap.Reconstruction, viewmats: Mapping[int, object] | None = None,
-                                       intrinsics: Mapping[int, object] | None = None) -> dict:
-    """:func:`reprojection_errors` after the 3D points are re-fitted to the given cameras.
-
-    The cameras (overridden as in :func:`reprojection_errors`) are held fixed and only the points
-    move (pycolmap's bundle adjuster), so the figure says how consistent the cameras are with the
-    model's feature tracks whatever points they came with: the SfM's own cameras score their
-    bundle-adjusted error, cameras off by a pose or focal error score more. ``rec`` is not modified.
-    """
-    return reprojection_errors(bundle_adjust(with_cameras(rec, viewmats, intrinsics), poses=False))
-
-
-def mean_reprojection_error(rec: pycolmap.Reconstruction, viewmats=None, intrinsics=None) -> float:
-    """Mean of :func:`reprojection_errors` (pixels)."""
-    return reprojection_errors(rec, viewmats, intrinsics)["mean"]
 
 
 def errors_markdown(err: dict) -> str:

@@ -36,13 +36,8 @@ from .gauge import camera_similarity
 from .gaussians import Splats, active_sh_degree
 from .geometry import apply_sim3, camera_centres, quat_mul, rotmat_to_quat
 from .io import image_pose, pinhole_intrinsics
-from .metrics import (
-    psnr,
-    reprojection_errors,
-    retriangulated_reprojection_errors,
-    scene_scale,
-    with_cameras,
-)
+from .metrics import psnr, scene_scale
+from .ba import reprojection_errors, retriangulated_reprojection_errors, with_cameras
 from .render import render, set_num_threads
 from .report import Report
 from .scene import Scene, points3d

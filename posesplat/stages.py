@@ -30,7 +30,7 @@ from .geometry import apply_sim3
 from .io import image_pose
 from .keypoints import KeypointOptions, refine_keypoints
 from .lm import block_levenberg_marquardt, levenberg_marquardt
-from .metrics import reprojection_errors, with_cameras
+from .ba import reprojection_errors, with_cameras
 from .render import render_jvp
 from .tracks import (
     adjust_everything,

@@ -19,7 +19,7 @@ import torch
 
 from .gauge import camera_similarity
 from .io import all_observations, image_pose, pinhole_intrinsics, set_image_pose
-from .metrics import bundle_adjust, tracks_intrinsics
+from .ba import bundle_adjust, tracks_intrinsics
 
 
 @dataclass(frozen=True)
@@ -159,7 +159,7 @@ def principal_points_from_tracks(rec: pycolmap.Reconstruction, camera_ids, max_s
     """``rec`` re-adjusted on its tracks with the principal points of those ``camera_ids`` that the
     tracks pin free as well: pinned where a bundle adjustment with all of ``camera_ids``' intrinsics
     free (every other camera's held) gives cx and cy a 1-sigma deviation of at most ``max_std_px``
-    (full-resolution pixels; :func:`posesplat.metrics.tracks_intrinsics`). Meant for cameras that one
+    (full-resolution pixels; :func:`posesplat.ba.tracks_intrinsics`). Meant for cameras that one
     image alone sees, whose principal point the photos cannot tell from a turn of that image while
     a few thousand well-spread tracks resect it. The adjustment frees the poses of the pinned
     cameras' images (but those of ``constant_images``) if ``poses``, their focal lengths if

@@ -216,7 +216,7 @@ def test_retriangulated_points_agree_with_the_perturbed_cameras(demo, tmp_path):
     its own tag; the CLI's ``perturb --points`` writes the same model."""
     from posesplat.config import NoiseSpec
     from posesplat.experiment import perturbed_model
-    from posesplat.metrics import reprojection_errors
+    from posesplat.ba import reprojection_errors
 
     ref = load_model(demo / "reference" / "0")[0]
     kept = perturbed_model(ref, NoiseSpec(rot_deg=1.0, trans=0.01, focal=0.03, pp=5), seed=0)
@@ -266,7 +266,7 @@ def test_noise_points_must_be_keep_or_retriangulate(tmp_path, capsys):
 def test_plot_pose_errors_for_eval(demo, tmp_path):
     ref = load_model(demo / "reference" / "0")[0]
     before = pose_errors(load_model(demo / "sparse" / "0")[0], ref)
-    from posesplat.metrics import perturb
+    from posesplat.perturbation import perturb
 
     after = pose_errors(perturb(ref, 0.1, 0.001, 0.0, 0.0, seed=3), ref)
     assert plot_pose_errors(after, tmp_path / "one.png", title="pred vs ref") == tmp_path / "one.png"

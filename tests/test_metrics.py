@@ -11,17 +11,9 @@ import pytest
 from shared_data import FOX, SACRE, needs
 import torch
 
-from posesplat.metrics import (
-    align_sim3,
-    camera_centers,
-    mean_reprojection_error,
-    perturb,
-    pose_errors,
-    psnr,
-    reprojection_errors,
-    scene_scale,
-    umeyama,
-)
+from posesplat.metrics import align_sim3, camera_centers, pose_errors, psnr, scene_scale, umeyama
+from posesplat.ba import mean_reprojection_error, reprojection_errors
+from posesplat.perturbation import perturb
 from posesplat.scene import image_pose, load_model, pinhole_intrinsics
 
 needs_data = needs(FOX / "sparse" / "0", FOX / "reference_ngp")
@@ -244,7 +236,7 @@ def test_reprojection_error(fox):
 def test_retriangulated_reprojection_error_judges_the_cameras(fox):
     """With the points re-fitted to the cameras, the SfM's own (bundle-adjusted) cameras score their
     error; perturbed cameras score more, whatever points they came with; the model is not touched."""
-    from posesplat.metrics import retriangulated_reprojection_errors
+    from posesplat.ba import retriangulated_reprojection_errors
 
     plain = reprojection_errors(fox)
     before = [fox.points3D[i].xyz.copy() for i in sorted(fox.points3D)[:50]]
@@ -266,7 +258,7 @@ def test_tracks_intrinsics_covariance_matches_the_spread_of_its_estimates(tmp_pa
     the fitted principal points scatter around the truth as the covariance says (its variance is
     scaled by the fit's residuals: unscaled it would be 4x too small)."""
     from posesplat.demo import make_demo
-    from posesplat.metrics import tracks_intrinsics
+    from posesplat.ba import tracks_intrinsics
 
     ref, _ = load_model(make_demo(tmp_path / "demo") / "reference" / "0")
     truth = np.asarray(ref.camera(1).params)[2:]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from benchmark_scripts import load_benchmark
-from posesplat.metrics import perturb
+from posesplat.perturbation import perturb
 from posesplat.scene import load_model
 
 

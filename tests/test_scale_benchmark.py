@@ -10,7 +10,8 @@ import pytest
 
 from benchmark_scripts import load_benchmark
 from posesplat.demo import TRUE_K, WIDTH, make_demo
-from posesplat.metrics import pose_errors, reprojection_errors
+from posesplat.metrics import pose_errors
+from posesplat.ba import reprojection_errors
 from posesplat.scene import load_model
 
 

@@ -9,7 +9,7 @@ import torch
 
 from posesplat import stages
 from posesplat.config import apply_overrides, load_config
-from posesplat.metrics import reprojection_errors, with_cameras
+from posesplat.ba import reprojection_errors, with_cameras
 from posesplat.refiner import Refiner
 from posesplat.scene import Scene
 

@@ -10,7 +10,9 @@ import torch
 from scenes import look_at
 
 from posesplat.io import with_own_cameras
-from posesplat.metrics import perturb, pose_errors, reprojection_errors, with_cameras
+from posesplat.metrics import pose_errors
+from posesplat.ba import reprojection_errors, with_cameras
+from posesplat.perturbation import perturb
 from posesplat.scene import load_model, pinhole_intrinsics, set_pinhole_intrinsics
 from posesplat.tracks import (
     Tracks,
