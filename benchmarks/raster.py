@@ -91,8 +91,8 @@ def tile_stats(args_fwd) -> dict:
 
     with torch.no_grad():
         means, quats, scales, opac, colors, viewmat, K, w, h = args_fwd
-        m2, con, _, dep, ext, radii = _Project.apply(means, quats, scales, None, opac, None, viewmat, K,
-                                                     w, h, 0, posesplat.conventions.NEAR_PLANE)
+        m2, con, _, dep, ext, radii, _ = _Project.apply(means, quats, scales, None, opac, None, viewmat, K,
+                                                        w, h, 0, posesplat.conventions.NEAR_PLANE, False)
         from posesplat import _C
         img = torch.empty(h, w, 3)
         tf = torch.empty(h, w)
