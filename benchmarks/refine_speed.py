@@ -98,7 +98,7 @@ def instrument(timer: PhaseTimer) -> None:
 
     import torch
 
-    from posesplat import densify, gaussians, refiner, scene, stages, tracks, viz
+    from posesplat import adam, densify, gaussians, refiner, scene, stages, tracks, viz
 
     render = importlib.import_module("posesplat.render")  # the package exports the function of that name
 
@@ -115,7 +115,7 @@ def instrument(timer: PhaseTimer) -> None:
     timer.wrap(torch.Tensor, "backward", "backward")
     timer.wrap(render._Rasterize, "backward", "raster_backward", static=True)
     timer.wrap(render._Project, "backward", "project_backward", static=True)
-    timer.wrap(torch.optim.Adam, "step", "adam")
+    timer.wrap(adam.Adam, "step", "adam")
     timer.wrap(scene.Scene, "load", "load")
     timer.wrap(scene, "write_refined_model", "write")  # run_refine imports these at call time: the wrappers
     timer.wrap(gaussians, "save_ply", "write")

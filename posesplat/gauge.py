@@ -1,6 +1,6 @@
 """The similarity that maps one set of cameras onto another (the gauge of a joint refinement).
 
-With three or more images whose centres do not all coincide it is :func:`posesplat.metrics.umeyama`
+With three or more images whose centres do not all coincide it is :func:`posesplat.geometry.umeyama`
 on the camera centres, exactly. Two images (or centres that all coincide) do not fix a similarity
 by their centres alone: the rotation about the line through them is free. There the points of each
 camera's axes are added, a baseline (the largest distance between two centres, or 1 where they
@@ -13,8 +13,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .geometry import camera_centres
-from .metrics import Sim3, umeyama
+from .geometry import Sim3, camera_centres, umeyama
 
 __all__ = ["camera_similarity"]
 

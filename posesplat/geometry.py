@@ -1,16 +1,21 @@
 """Rotations, quaternions and camera frames: the one home of the small geometry the pipeline shares.
 
 Quaternions are (w, x, y, z); view matrices are world-to-camera T_cw [..., 4, 4] (OpenCV axes).
-The SE(3) exponential of the camera parameters is :func:`posesplat.cameras.se3_exp`; the
+Similarities: :class:`Sim3` and :func:`umeyama` (numpy, float64; ``posesplat.metrics.align_sim3``
+prefers pycolmap's estimator and falls back to it). The SE(3) exponential of the camera
+parameters is :func:`posesplat.cameras.se3_exp` (beside the parameters it maps); the
 renderer's own copies (posesplat.reference, csrc/) stay apart on purpose: the reference is the
 tests' independent oracle.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numpy as np
 import torch
 
-__all__ = ["quat_to_rotmat", "rotmat_to_quat", "quat_mul", "camera_centres", "apply_sim3"]
+__all__ = ["quat_to_rotmat", "rotmat_to_quat", "quat_mul", "camera_centres", "apply_sim3", "Sim3", "umeyama"]
 
 
 def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
@@ -61,3 +66,47 @@ def apply_sim3(V: torch.Tensor, s: float, R: torch.Tensor, t: torch.Tensor) -> t
     out[:, :3, :3] = V[:, :3, :3] @ R.T
     out[:, :3, 3] = -(out[:, :3, :3] @ t) + s * V[:, :3, 3]
     return out
+
+
+@dataclass
+class Sim3:
+    """``x_tgt = scale * rotation @ x_src + translation``."""
+
+    scale: float
+    rotation: np.ndarray  # [3,3]
+    translation: np.ndarray  # [3]
+
+    def apply(self, points) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64)
+        return self.scale * p @ self.rotation.T + self.translation
+
+    def matrix(self) -> np.ndarray:
+        m = np.eye(4)
+        m[:3, :3] = self.scale * self.rotation
+        m[:3, 3] = self.translation
+        return m
+
+    def todict(self) -> dict:
+        return {"scale": float(self.scale), "rotation": self.rotation.tolist(), "translation": self.translation.tolist()}
+
+
+def umeyama(src, tgt) -> Sim3:
+    """Least-squares similarity tgt ~ s R src + t (Umeyama 1991), numpy."""
+    src = np.asarray(src, dtype=np.float64)
+    tgt = np.asarray(tgt, dtype=np.float64)
+    if src.shape != tgt.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
+        raise ValueError("umeyama needs two [M,3] arrays, M >= 3")
+    mu_s, mu_t = src.mean(0), tgt.mean(0)
+    xs, xt = src - mu_s, tgt - mu_t
+    var_s = (xs**2).sum() / len(src)
+    if var_s <= 0:
+        raise ValueError("umeyama: the source points all coincide")
+    cov = xt.T @ xs / len(src)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / var_s)
+    t = mu_t - s * R @ mu_s
+    return Sim3(s, R, t)

@@ -24,7 +24,6 @@ Definitions (used by the report and the benchmarks):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
@@ -32,63 +31,18 @@ import pycolmap
 import torch
 
 from .cameras import rotation_angle_deg
+from .geometry import Sim3, umeyama
 from .io import (
     pinhole_intrinsics,
 )
 
 __all__ = [
-    "Sim3",
     "align_sim3",
-    "umeyama",
     "scene_scale",
     "camera_centers",
     "pose_errors",
     "psnr",
 ]
-
-
-@dataclass
-class Sim3:
-    """``x_tgt = scale * rotation @ x_src + translation``."""
-
-    scale: float
-    rotation: np.ndarray  # [3,3]
-    translation: np.ndarray  # [3]
-
-    def apply(self, points) -> np.ndarray:
-        p = np.asarray(points, dtype=np.float64)
-        return self.scale * p @ self.rotation.T + self.translation
-
-    def matrix(self) -> np.ndarray:
-        m = np.eye(4)
-        m[:3, :3] = self.scale * self.rotation
-        m[:3, 3] = self.translation
-        return m
-
-    def todict(self) -> dict:
-        return {"scale": float(self.scale), "rotation": self.rotation.tolist(), "translation": self.translation.tolist()}
-
-
-def umeyama(src, tgt) -> Sim3:
-    """Least-squares similarity tgt ~ s R src + t (Umeyama 1991), numpy."""
-    src = np.asarray(src, dtype=np.float64)
-    tgt = np.asarray(tgt, dtype=np.float64)
-    if src.shape != tgt.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
-        raise ValueError("umeyama needs two [M,3] arrays, M >= 3")
-    mu_s, mu_t = src.mean(0), tgt.mean(0)
-    xs, xt = src - mu_s, tgt - mu_t
-    var_s = (xs**2).sum() / len(src)
-    if var_s <= 0:
-        raise ValueError("umeyama: the source points all coincide")
-    cov = xt.T @ xs / len(src)
-    U, D, Vt = np.linalg.svd(cov)
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2, 2] = -1
-    R = U @ S @ Vt
-    s = float(np.trace(np.diag(D) @ S) / var_s)
-    t = mu_t - s * R @ mu_s
-    return Sim3(s, R, t)
 
 
 def align_sim3(pred_centers, ref_centers) -> Sim3:

@@ -8,7 +8,17 @@ from pathlib import Path
 import pycolmap
 import pytest
 
-from posesplat.demo import make_demo
+import posesplat
+
+REPO = Path(__file__).resolve().parents[1]
+# An editable install of another clone redirects `import posesplat` there (its import hook comes
+# before sys.path): the tests would pass or fail on that code, not this checkout's.
+if Path(posesplat.__file__).resolve().parent != REPO / "posesplat":
+    pytest.exit(f"posesplat is imported from {Path(posesplat.__file__).parent}, not from this checkout ({REPO}); "
+                f"install it here first: pip install --no-build-isolation -e {REPO} (or bash scripts/setup.sh)",
+                returncode=4)
+
+from posesplat.demo import make_demo  # noqa: E402
 
 
 def demo_scene_dir(tmp_path_factory) -> Path:

@@ -146,3 +146,20 @@ def test_config_lists_every_key_with_its_default_and_meaning(capsys):
     assert "steps" in lines["optim.steps"].split("#", 1)[1]
     assert cli.main(["config", "optim.stepz"]) == 2
     assert "did you mean 'optim.steps'" in capsys.readouterr().err
+
+
+def test_tests_refuse_another_checkouts_posesplat(tmp_path):
+    """Run from a copy of the tests beside no package of theirs, the suite stops at once and says
+    which posesplat it found (an editable install of another clone would otherwise be tested)."""
+    import shutil
+    import subprocess
+    import sys
+
+    here = Path(__file__).resolve().parent
+    (tmp_path / "tests").mkdir()
+    shutil.copy(here / "conftest.py", tmp_path / "tests" / "conftest.py")
+    (tmp_path / "tests" / "test_x.py").write_text("def test_x():\n    pass\n")
+    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode != 0
+    assert f"not from this checkout ({tmp_path})" in run.stdout + run.stderr

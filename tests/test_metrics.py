@@ -8,11 +8,12 @@ import math
 import numpy as np
 import pycolmap
 import pytest
-from shared_data import FOX, SACRE, needs
 import torch
+from shared_data import FOX, SACRE, needs
 
-from posesplat.metrics import align_sim3, camera_centers, pose_errors, psnr, scene_scale, umeyama
 from posesplat.ba import mean_reprojection_error, reprojection_errors
+from posesplat.geometry import umeyama
+from posesplat.metrics import align_sim3, camera_centers, pose_errors, psnr, scene_scale
 from posesplat.perturbation import perturb
 from posesplat.scene import image_pose, load_model, pinhole_intrinsics
 
@@ -257,8 +258,8 @@ def test_tracks_intrinsics_covariance_matches_the_spread_of_its_estimates(tmp_pa
     """The demo's true model, its keypoints re-drawn 12 times as exact projections plus 0.5 px noise:
     the fitted principal points scatter around the truth as the covariance says (its variance is
     scaled by the fit's residuals: unscaled it would be 4x too small)."""
-    from posesplat.demo import make_demo
     from posesplat.ba import tracks_intrinsics
+    from posesplat.demo import make_demo
 
     ref, _ = load_model(make_demo(tmp_path / "demo") / "reference" / "0")
     truth = np.asarray(ref.camera(1).params)[2:]
