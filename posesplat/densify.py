@@ -151,10 +151,12 @@ class Densifier(Strategy):
             raise ValueError(f"the render has {n} Gaussians but the statistics have {self.grad_accum.shape[0]}: "
                              "edit the splats only through Densifier.step (or call reset_stats)")
         with torch.no_grad():
-            vis = out.radii > 0
-            norms = grad.detach()[vis].to(torch.float64).norm(dim=-1) * float(grad_scale)
-            self.grad_accum[vis] += norms
-            self.count[vis] += 1
+            # the visible rows found once (three boolean-mask indexings each searched them again);
+            # each row gets one addition either way, so the sums are the same bits
+            vis = torch.nonzero(out.radii > 0).squeeze(1)
+            norms = grad.detach().index_select(0, vis).to(torch.float64).norm(dim=-1) * float(grad_scale)
+            self.grad_accum.index_add_(0, vis, norms)
+            self.count.index_add_(0, vis, torch.ones_like(vis))
             self.max_radii = torch.maximum(self.max_radii, out.radii.to(torch.int32))
         h, w = int(out.image.shape[0]), int(out.image.shape[1])
         self.image_size = (w, h) if self.image_size is None else (max(w, self.image_size[0]),
