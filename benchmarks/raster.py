@@ -102,11 +102,16 @@ def tile_stats(args_fwd) -> dict:
             "pairs_evaluated": int(n_eval), "pairs_blended": int(n_blend)}
 
 
-def arithmetic_bound(pairs_evaluated: int, m: dict, threads: int) -> dict:
-    """The compositing's arithmetic bound (module docstring) at ``threads``, and each measured
-    time as a multiple of it."""
-    rate = calibration(threads)["gflops"] / 2 * 1e9  # operations per second without FMA
+def float_rate(threads: int) -> float:
+    """Operations per second without FMA at ``threads``: half the matmul calibration's GFLOP/s."""
+    rate = calibration(threads)["gflops"] / 2 * 1e9
     torch.set_num_threads(1)  # as main() has it: the calibration set torch's threads
+    return rate
+
+
+def arithmetic_bound(pairs_evaluated: int, m: dict, rate: float) -> dict:
+    """The compositing's arithmetic bound (module docstring) at ``rate`` (:func:`float_rate`), and
+    each measured time as a multiple of it."""
     fwd = OPS_PER_PAIR["forward"] * pairs_evaluated / rate * 1e3
     both = (OPS_PER_PAIR["forward"] + OPS_PER_PAIR["backward"]) * pairs_evaluated / rate * 1e3
     return {"calibration_gflops": 2 * rate / 1e9, "bound_forward_ms": fwd, "bound_forward_backward_ms": both,
@@ -125,6 +130,7 @@ def main() -> None:
     result = {"scene": "garden-init", "gaussians": int(d["means"].shape[0]),
               "machine": describe(), "runs": opts.runs, "resolutions": {}}
     old = posesplat.get_num_threads()
+    rates = {threads: float_rate(threads) for threads in (1, 2)}  # once per run, not per resolution
     for scale in ("1x", "2x"):
         fa, ba = inputs(d, scale, False), inputs(d, scale, True)
         res = {"width": fa[7], "height": fa[8], **tile_stats(fa)}
@@ -134,7 +140,7 @@ def main() -> None:
             m["blended_pairs_per_s_forward"] = res["pairs_blended"] / (m["forward_ms"] / 1e3)
             m["tile_pairs_per_s_forward"] = res["tile_entries"] * 256 / (m["forward_ms"] / 1e3)
             m["blended_pairs_per_s_forward_backward"] = res["pairs_blended"] / (m["forward_backward_ms"] / 1e3)
-            m.update(arithmetic_bound(res["pairs_evaluated"], m, threads))
+            m.update(arithmetic_bound(res["pairs_evaluated"], m, rates[threads]))
             res[f"posesplat_{threads}_threads"] = m
         posesplat.set_num_threads(old)
         one, two = res["posesplat_1_threads"], res["posesplat_2_threads"]

@@ -49,9 +49,9 @@ sys.path.insert(0, str(ROOT))  # the checkout this script lies in, not another i
 import pycolmap  # noqa: E402
 
 from posesplat.environment import describe, print_results  # noqa: E402
+from posesplat.ba import bundle_adjust  # noqa: E402
 from posesplat.keypoints import refine_keypoints  # noqa: E402
 from posesplat.metrics import pose_errors  # noqa: E402
-from posesplat.ba import bundle_adjust
 from posesplat.scene import Scene  # noqa: E402
 from posesplat.truth import (fox_scene, garden_scene, run_sfm, tiny_scene, truth_model, truth_start_model,  # noqa: E402
                              write_photos)

@@ -39,11 +39,9 @@ struct Splat {
   float row_c, row_k1, row_k2;  // span on row dy: centre mx + row_c dy, half sqrt(k1 - k2 dy^2)
 };
 
-// Every field is written below: no value-initialisation of a buffer this size (6.6 MB for 138 k
-// Gaussians) on every call.
 template <typename T>
-std::unique_ptr<Splat<T>[]> pack(const RasterInputs<T>& in) {
-  std::unique_ptr<Splat<T>[]> s(new Splat<T>[size_t(in.n)]);
+std::vector<Splat<T>> pack(const RasterInputs<T>& in) {
+  std::vector<Splat<T>> s(in.n);
   parallel_for(in.n, 4096, [&](int64_t b, int64_t e) {
     for (int64_t i = b; i < e; ++i) {
       Splat<T>& p = s[i];
@@ -298,7 +296,7 @@ inline void jvp_chunk(T* __restrict Tt, T* __restrict Cr, T* __restrict Cg, T* _
 template <typename T>
 void rasterize_forward(const RasterInputs<T>& in, const Binning& bin, T* image, T* t_final,
                        RasterStats* stats) {
-  const auto splats = pack(in);
+  const std::vector<Splat<T>> splats = pack(in);
   const int ntiles = bin.tiles_x * bin.tiles_y;
   const T bg[3] = {in.background ? in.background[0] : T(0), in.background ? in.background[1] : T(0),
                    in.background ? in.background[2] : T(0)};
@@ -364,11 +362,9 @@ void rasterize_forward(const RasterInputs<T>& in, const Binning& bin, T* image, 
 
 template <typename T>
 void rasterize_backward(const RasterInputs<T>& in, const Binning& bin, const RasterGrads<T>& g) {
-  const auto splats = pack(in);
+  const std::vector<Splat<T>> splats = pack(in);
   const int ntiles = bin.tiles_x * bin.tiles_y;
-  // every slot is written, by the entry's tile or, past where the tile's pixels all stopped, zeroed
-  // there: no zeroing of the whole buffer (8.6 MB at 240 k entries) first
-  std::unique_ptr<T[]> slots(new T[size_t(bin.entries()) * kGradTerms]);
+  std::vector<T> slots(size_t(bin.entries()) * kGradTerms, T(0));
   std::vector<double> tile_bg(size_t(ntiles) * 3, 0.0);
   parallel_for(ntiles, 1, [&](int64_t tb, int64_t te) {
     std::unique_ptr<BackTile<T>> btp(new BackTile<T>);
@@ -399,8 +395,7 @@ void rasterize_backward(const RasterInputs<T>& in, const Binning& bin, const Ras
       for (int c = 0; c < 3; ++c) tile_bg[3 * t + c] = bgs[c];
       const int n_off = n_done;
       alignas(64) T lane_stops[kLanes] = {0};
-      int32_t k = bin.tile_offsets[t];
-      for (; k < bin.tile_offsets[t + 1] && n_done < kPix; ++k) {
+      for (int32_t k = bin.tile_offsets[t]; k < bin.tile_offsets[t + 1] && n_done < kPix; ++k) {
         if (k + 8 < bin.tile_offsets[t + 1]) __builtin_prefetch(&splats[bin.gauss_ids[k + 8]]);
         const Splat<T>& s = splats[bin.gauss_ids[k]];
         for (int j = 0; j < kGradTerms; ++j)
@@ -417,15 +412,13 @@ void rasterize_backward(const RasterInputs<T>& in, const Binning& bin, const Ras
         }
         n_done = n_off;
         for (int l = 0; l < kLanes; ++l) n_done += int(lane_stops[l]);
-        T* slot = slots.get() + size_t(k) * kGradTerms;
+        T* slot = slots.data() + size_t(k) * kGradTerms;
         for (int j = 0; j < kGradTerms; ++j) {
           T sum = 0;
           for (int l = 0; l < kLanes; ++l) sum += ga[j][l];
           slot[j] = sum;
         }
       }
-      for (; k < bin.tile_offsets[t + 1]; ++k)  // not reached: the tile's pixels had all stopped
-        for (int j = 0; j < kGradTerms; ++j) slots[size_t(k) * kGradTerms + j] = T(0);
     }
   });
   // each Gaussian sums its slots in a fixed order (its tiles in raster order)
@@ -433,7 +426,7 @@ void rasterize_backward(const RasterInputs<T>& in, const Binning& bin, const Ras
     for (int64_t i = b; i < e; ++i) {
       double sum[kGradTerms] = {0};
       for (int32_t k = bin.gauss_offsets[i]; k < bin.gauss_offsets[i + 1]; ++k) {
-        const T* slot = slots.get() + size_t(bin.slot_of[k]) * kGradTerms;
+        const T* slot = slots.data() + size_t(bin.slot_of[k]) * kGradTerms;
         for (int j = 0; j < kGradTerms; ++j) sum[j] += double(slot[j]);
       }
       if (g.means2d) { g.means2d[2 * i] = T(sum[0]); g.means2d[2 * i + 1] = T(sum[1]); }
@@ -453,7 +446,7 @@ void rasterize_backward(const RasterInputs<T>& in, const Binning& bin, const Ras
 template <typename T>
 void rasterize_jvp(const RasterInputs<T>& in, const Binning& bin, const RasterTangents<T>& tg, T* image,
                    T* t_final) {
-  const auto splats = pack(in);
+  const std::vector<Splat<T>> splats = pack(in);
   const int ntiles = bin.tiles_x * bin.tiles_y;
   const int dirs = tg.dirs;
   const T bg[3] = {in.background ? in.background[0] : T(0), in.background ? in.background[1] : T(0),

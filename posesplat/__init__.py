@@ -8,7 +8,6 @@ Also public: ``demo_config``, ``make_demo`` (the demo scene), ``load_model`` and
 """
 
 
-
 def _load_pycolmap_keeping_sigterm() -> None:
     """pycolmap's glog installs, on import, a SIGTERM handler that prints a native crash report
     (and can deadlock in malloc doing so): load it first, SIGTERM held back, and put back what
@@ -53,4 +52,6 @@ def __getattr__(name: str):
 
 def __dir__():
     return sorted(set(globals()) | set(_LAZY))
+
+
 __version__ = "0.1.0"

@@ -34,9 +34,10 @@ try:
 except ImportError:  # pragma: no cover - not POSIX: no folder locks
     fcntl = None
 
+from .atomic import NO_SPACE as _NO_SPACE
+from .atomic import free_bytes as _free_bytes
 from .atomic import temp_dir, write_atomic
 from .checkpoint import checkpoint_path, load_checkpoint, save_checkpoint, tmp_path
-from .checkpoint import free_bytes as _free_bytes
 from .environment import describe
 from .errors import DiskFullError, InputError
 from .log import logger as log
@@ -71,9 +72,6 @@ def demo_config():
     from .config import apply_overrides, load_config
 
     return apply_overrides(load_config(None), DEMO_OVERRIDES)
-
-
-_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
 
 def check_out(out: Path, inputs: Sequence[tuple[str, Path]] = ()) -> Path:

@@ -4,13 +4,26 @@ run killed half-way) never sees a partial one. The one home of that pattern in p
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import secrets
+import shutil
 import tempfile
 from pathlib import Path
 from typing import BinaryIO, Iterator, Optional, Union
 
-__all__ = ["temp_dir", "atomic_file", "write_atomic"]
+__all__ = ["temp_dir", "atomic_file", "write_atomic", "NO_SPACE", "free_bytes"]
+
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)  # the errnos of a write that did not fit
+
+
+def free_bytes(folder: Union[str, os.PathLike]) -> Optional[int]:
+    """Free bytes on ``folder``'s file system (None where it cannot be asked): what a full-disk
+    message says."""
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return None
 
 
 def temp_dir(parent: Path, prefix: str, suffix: str = "") -> Path:

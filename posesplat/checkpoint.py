@@ -12,19 +12,13 @@ PosixPath('runs/fox.checkpoint.pt')
 
 from __future__ import annotations
 
-import errno
 import io
-import shutil
 from pathlib import Path
-from typing import Optional
 
-from .atomic import write_atomic
+from .atomic import NO_SPACE, free_bytes, write_atomic
 from .errors import DiskFullError, InputError, not_a_regular_file
 
 __all__ = ["checkpoint_path", "tmp_path", "save_checkpoint", "load_checkpoint"]
-
-_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
-
 
 def checkpoint_path(out: Path) -> Path:
     """The checkpoint of a run writing to ``out``."""
@@ -35,13 +29,6 @@ def tmp_path(path: Path) -> Path:
     """Where a checkpoint is written before it is renamed over ``path`` (a fixed name, so that a
     crashed run's half-written one can be found and removed)."""
     return path.with_name(path.name + ".tmp")
-
-
-def free_bytes(folder: Path) -> Optional[int]:
-    try:
-        return shutil.disk_usage(folder).free
-    except OSError:
-        return None
 
 
 def save_checkpoint(path: Path, refiner, cfg_dict: dict) -> None:
@@ -56,7 +43,7 @@ def save_checkpoint(path: Path, refiner, cfg_dict: dict) -> None:
     try:
         write_atomic(path, data, tmp=tmp_path(path))
     except OSError as e:
-        if e.errno in _NO_SPACE:
+        if e.errno in NO_SPACE:
             raise DiskFullError(path, "the checkpoint", len(data), free_bytes(path.parent)) from None
         raise
 

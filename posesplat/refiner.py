@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from .adam import Adam
+from .ba import reprojection_errors, retriangulated_reprojection_errors, with_cameras
 from .cameras import CameraParams, conditioning_hints, rotation_angle_deg
 from .config import Config
 from .densify import make_strategy
@@ -37,7 +38,6 @@ from .gaussians import Splats, active_sh_degree
 from .geometry import apply_sim3, camera_centres, quat_mul, rotmat_to_quat
 from .io import image_pose, pinhole_intrinsics
 from .metrics import psnr, scene_scale
-from .ba import reprojection_errors, retriangulated_reprojection_errors, with_cameras
 from .render import render, set_num_threads
 from .report import Report
 from .scene import Scene, points3d
