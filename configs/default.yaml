@@ -43,7 +43,9 @@ splats:
                           # 1.9 px off with these six, 2.5 with four at 500-2000; docs/accuracy.md); [] = never;
                           # steps past the end are ignored; none where most images have a camera of their own
   restart_points: model   # what a restart seeds from: model (points3D, or the initial adjustment's) |
-                          # retriangulated (the tracks triangulated afresh from the current cameras)
+                          # retriangulated (the tracks triangulated afresh from the current cameras) |
+                          # splats (points3D plus centres of the current splats with opacity > 0.5)
+  restart_splat_points: 20000  # [0, 10000000] with restart_points: splats, at most this many splat centres
   lr_scales: 5.0e-3       # [0.0, 1e9]
   lr_quats: 1.0e-3        # [0.0, 1e9]
   lr_opacity: 5.0e-2      # [0.0, 1e9]

@@ -163,7 +163,10 @@ class SplatsConfig:
     restart_at: list[int] = _f(lo=1, hi=MAX_STEPS, factory=lambda: [300, 600, 900, 1200, 1500, 2000])
     # what a restart seeds from: the model's points, or its tracks triangulated afresh from the
     # current cameras (so the splats stop re-learning the geometry of the input's camera errors)
-    restart_points: Literal["model", "retriangulated"] = "model"
+    # ("splats": the model's points plus up to restart_splat_points centres of the current splats
+    # with opacity > 0.5, so the fresh splats start on the surfaces the photos have shown)
+    restart_points: Literal["model", "retriangulated", "splats"] = "model"
+    restart_splat_points: int = _f(20000, 0, 10_000_000)
     lr_scales: float = _f(5e-3, 0.0, MAX_LR)
     lr_quats: float = _f(1e-3, 0.0, MAX_LR)
     lr_opacity: float = _f(5e-2, 0.0, MAX_LR)

@@ -34,7 +34,7 @@ from .densify import make_strategy
 from .distributed import SINGLE, World
 from .errors import InputError
 from .gauge import camera_similarity
-from .gaussians import Splats, active_sh_degree
+from .gaussians import Splats, active_sh_degree, sh0_to_rgb
 from .geometry import apply_sim3, camera_centres, quat_mul, rotmat_to_quat
 from .io import image_pose, pinhole_intrinsics
 from .metrics import psnr, scene_scale
@@ -206,11 +206,29 @@ class Refiner:
         """[P,3] points and [P,3] colours a restart seeds from (``splats.restart_points``)."""
         if self.cfg.splats.restart_points == "model":
             return self.seed_points
+        if self.cfg.splats.restart_points == "splats":
+            return self._splat_seeds()
         rec = retriangulated(with_cameras(self.scene.reconstruction, viewmats=self.cams.export_viewmats(),
                                           intrinsics=self.cams.export_intrinsics()))
         if len(rec.points3D) < 0.5 * len(self.seed_points[0]):  # the cameras lost the tracks: keep the model's
             return self.seed_points
         return points3d(rec)
+
+    def _splat_seeds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The model's points and up to ``splats.restart_splat_points`` centres of the current
+        splats with opacity > 0.5 (their colour from SH band 0), chosen by a generator of the seed
+        and the step: [P,3] points, [P,3] colours."""
+        xyz, rgb = self.seed_points
+        with torch.no_grad():
+            rows = (self.splats.opacities > 0.5).nonzero().squeeze(1)
+            n = min(len(rows), self.cfg.splats.restart_splat_points)
+            if n == 0:
+                return xyz, rgb
+            g = torch.Generator().manual_seed(self.cfg.optim.seed * 1_000_003 + self.step)
+            rows = rows[torch.randperm(len(rows), generator=g)[:n]].sort().values
+            means = self.splats.means.detach()[rows].to(xyz.dtype)
+            colours = sh0_to_rgb(self.splats.sh0.detach()[rows, 0]).clamp(0.0, 1.0).to(rgb.dtype)
+        return torch.cat([xyz, means]), torch.cat([rgb, colours])
 
     def undistort_to(self, K: Optional[Mapping[int, Sequence[float]]]) -> None:
         """The photos undistorted to the intrinsics ``K`` (camera id -> full-resolution fx, fy, cx,

@@ -447,6 +447,29 @@ def test_restart_at_seeds_the_splats_afresh_and_keeps_the_cameras(tmp_path_facto
         "the cameras did not go on after the restart"
 
 
+def test_restart_points_splats_seeds_from_the_model_and_the_opaque_splats(tmp_path_factory):
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=0", "splats.restart_points=splats",
+                                         "splats.restart_splat_points=500", "splats.init_opacity=0.6"])
+    xyz, rgb = r.seed_points
+    for step in range(30):
+        r.train_step(step, step % len(r.scene))
+    opaque = r.splats.opacities.detach() > 0.5
+    assert int(opaque.sum()) > 500, "too few opaque splats: the test would not see the cap"
+    pts, cols = r._restart_points()
+    assert torch.equal(pts[:len(xyz)], xyz) and torch.equal(cols[:len(rgb)], rgb), "the model's points come first"
+    extra = pts[len(xyz):]
+    assert len(extra) == 500, "not restart_splat_points centres"
+    centres = r.splats.means.detach()[opaque]
+    assert bool((torch.cdist(extra.double(), centres.double()).min(1).values == 0).all()), \
+        "a seed that is no opaque splat's centre"
+    assert len(torch.unique(extra, dim=0)) == 500, "a splat chosen twice"
+    assert float(cols[len(xyz):].min()) >= 0 and float(cols[len(xyz):].max()) <= 1
+    again, _ = r._restart_points()
+    assert torch.equal(again, pts), "the same step chose other splats"
+    r.restart_splats()
+    assert len(r.splats) == len(xyz) + 500
+
+
 @pytest.mark.parametrize("stop_after", [5, 6])
 def test_a_resumed_run_across_a_restart_ends_bit_for_bit_as_an_uninterrupted_one(tmp_path_factory, stop_after):
     """Restart at step 6; stopped before it (after step 5: the checkpoint's step is the restart's)
