@@ -125,6 +125,7 @@ def _main_refine(argv: Sequence[str]) -> int:
     p = _refine_parser()
     a = p.parse_args(argv)
     debug = a.debug
+    written = None  # the output folder, once the run has written it
     configure_logging(quiet=a.quiet, verbose=a.verbose)
     if a.workers < 1:
         p.error(f"--workers must be >= 1, got {a.workers}")
@@ -163,6 +164,7 @@ def _main_refine(argv: Sequence[str]) -> int:
             return _signal_status()
         if not report:  # a data-parallel worker: rank 0 writes and reports
             return 0
+        written = out  # a stop from here on comes after the outputs were written
         if not a.quiet:
             _print_comparison(report)
             print(f"wrote {out}/ (sparse/0, splats.ply, report.json, config.yaml) in "
@@ -170,7 +172,8 @@ def _main_refine(argv: Sequence[str]) -> int:
         return 0
     except KeyboardInterrupt:
         if os.environ.get("RANK", "0") == "0":
-            print("refine-cameras: interrupted; no output was written", file=sys.stderr)
+            said = f"after writing {written}/" if written is not None else "no output was written"
+            print(f"refine-cameras: interrupted; {said}", file=sys.stderr)
         return _signal_status()
     except Exception as e:  # worded errors exit 2; anything else is a bug: show it
         if debug or not is_user_error(e):

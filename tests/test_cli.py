@@ -26,6 +26,29 @@ def test_a_config_file_given_with_demo_goes_over_the_demo_settings(tmp_path, mon
     assert cfg.data.downscale == 1 and cfg.cameras.warmup == 150  # the demo's, where the file is silent
 
 
+@pytest.mark.parametrize("stop_in", ["run", "printing"])
+def test_a_stop_says_whether_the_outputs_were_written(tmp_path, monkeypatch, capsys, stop_in):
+    """Ctrl-C while the run goes: nothing written; while its summary prints: the outputs are there."""
+    from posesplat import cli
+
+    def fake_run(model, images, out, cfg, **kw):
+        if stop_in == "run":
+            raise KeyboardInterrupt
+        return {"time_s": {"total": 1.0}}
+
+    def fake_print(report):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "run_refine", fake_run)
+    monkeypatch.setattr(cli, "_print_comparison", fake_print)
+    monkeypatch.setattr(cli, "received_signals", [])
+    out = tmp_path / "o"
+    assert cli.main_refine(["--demo", "--out", str(out)]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    want = "no output was written" if stop_in == "run" else f"after writing {out}/"
+    assert err == [f"refine-cameras: interrupted; {want}"]
+
+
 @needs(FOX / "sparse" / "0", FOX / "reference_ngp")
 def test_eval_scores_against_a_reference_of_cameras_only(tmp_path, capsys):
     """instant-ngp's poses of the fox capture come without points; eval needs none."""
