@@ -27,7 +27,7 @@ def test_float64_is_kornias_ssim(h, w):
     x, xk = a.clone().requires_grad_(True), a.clone().requires_grad_(True)
     gw = torch.rand(h, w, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     m, k = ssim_map(x, b), _kornia(xk, b)
-    assert float((m - k).abs().max()) < 1e-12
+    assert float((m - k).detach().abs().max()) < 1e-12
     (m * gw).sum().backward()
     (k * gw).sum().backward()
     assert float((x.grad - xk.grad).abs().max()) < 1e-10 * float(xk.grad.abs().max())

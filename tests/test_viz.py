@@ -227,7 +227,9 @@ def test_live_connect(tmp_path, capsys, scene):
 
     cfg = load_config(None)
     server = rr.RecordingStream("posesplat-test-viewer")
-    url = server.serve_grpc(grpc_port=_free_port())
+    # newer rerun renamed serve_grpc to serve_relay (0.47 warns on the old name)
+    serve = getattr(server, "serve_relay", None) or server.serve_grpc
+    url = serve(grpc_port=_free_port())
     host_port = url.split("://", 1)[1].split("/", 1)[0]  # HOST:PORT is taken as rerun+http://HOST:PORT/proxy
     with viz.RerunLogger(scene, cfg, save_path=tmp_path / "a.rrd", live=["connect", host_port]) as lg:
         assert lg.sink_kinds == ["FileSink", "GrpcSink"]
