@@ -78,6 +78,7 @@ cameras:
                           # the input's camera errors first (fox: focal 1.6-2.1 % left after 300, 0.95-1.4 % after 50)
   lone_camera_warmup: 300 # [0, 1000000] the intrinsics of a camera seen by one image only move from this step
                           # (or from `warmup`, if later): only the splats hold such a focal length
+  restart_hold: 0         # [0, 1000000] steps after each splat restart during which every camera holds
   intrinsics_from: 0      # [0, 1000000] every camera's focal length and principal point hold before this step (the
                           # poses move from `warmup`): young splats drag them along directions the photos hardly pin; 0 = from the warm-up
   lr_pose: 0.2            # [0.0, 1e9] Adam steps; with `condition`, in full-resolution pixels a step moves the points

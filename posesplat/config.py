@@ -217,6 +217,9 @@ class CamerasConfig:
     # a camera seen by one image only: its intrinsics wait this long (the poses do not), since
     # nothing but the splats holds such a focal length, and young splats let it drift with the depth
     lone_camera_warmup: int = _f(300, 0, MAX_STEPS)
+    # steps after each splat restart during which every camera holds: the young splats pull the
+    # cameras about (docs/accuracy.md, "last session"); 0 = the cameras go on through restarts
+    restart_hold: int = _f(0, 0, MAX_STEPS)
     # every camera's focal length and principal point hold before this step (the poses move from
     # `warmup`): young splats drag the intrinsics along a direction the photos hardly pin (focal ~
     # depth, principal point ~ a common turn); 0 = from the warm-up

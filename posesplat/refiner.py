@@ -391,7 +391,8 @@ class Refiner:
             return info
         self.densifier.after_backward(self.splats, out, (target.shape[1], target.shape[0]))
         self.opt.step()
-        if not splats_only and self.cam_opt is not None and step >= cfg.cameras.warmup:
+        if not splats_only and self.cam_opt is not None and step >= cfg.cameras.warmup \
+                and not self._held_after_restart(step):
             if not self.step_cameras(self.cam_opt, step):
                 info["skipped"] = True
         if self.exposure is not None:
@@ -434,6 +435,12 @@ class Refiner:
         if step < self.cfg.cameras.intrinsics_from:
             return torch.ones_like(self.lone_cameras)
         return self.lone_cameras if self._lone_held(step) else torch.zeros_like(self.lone_cameras)
+
+    def _held_after_restart(self, step: int) -> bool:
+        """Whether every camera holds at ``step``: within ``cameras.restart_hold`` steps of a restart."""
+        hold = self.cfg.cameras.restart_hold
+        last = max([r for r in self.restart_steps if r <= step], default=None)
+        return bool(hold) and last is not None and step - last < hold
 
     def _lone_held(self, step: int) -> bool:
         """Whether the intrinsics of cameras seen by one image hold at ``step``: for

@@ -447,6 +447,17 @@ def test_restart_at_seeds_the_splats_afresh_and_keeps_the_cameras(tmp_path_facto
         "the cameras did not go on after the restart"
 
 
+def test_restart_hold_holds_every_camera_for_that_many_steps_after_a_restart(tmp_path_factory):
+    r = _demo_refiner(tmp_path_factory, ["cameras.warmup=0", "splats.restart_at=[4]", "cameras.restart_hold=2",
+                                         "optim.steps=12"])
+    moved = []
+    for step in range(8):
+        before = [p.detach().clone() for p in r.cams.parameters()]
+        r.train_step(step, step % len(r.scene))
+        moved.append(any(not torch.equal(a, p.detach()) for a, p in zip(before, r.cams.parameters())))
+    assert moved == [True] * 4 + [False] * 2 + [True] * 2
+
+
 def test_restart_points_splats_seeds_from_the_model_and_the_opaque_splats(tmp_path_factory):
     r = _demo_refiner(tmp_path_factory, ["cameras.warmup=0", "splats.restart_points=splats",
                                          "splats.restart_splat_points=500", "splats.init_opacity=0.6"])
