@@ -4,7 +4,7 @@
 The default's initial adjustment (keypoints aligned, then the tracks' bundle adjustment) places the
 cameras of the scene's SfM model. Splats are then grown on the images of even rank (by name) with
 every camera held, and each image of odd rank, which those splats never saw, gets its pose fitted
-against them by Levenberg-Marquardt (exact Jacobians, the splats held). If the odd images' errors
+against them by the pose LM stage (exact Jacobians, the splats held). If the odd images' errors
 against the truth fall, the photos outvote each camera's own error once the splats are not fitted
 to it; if they stay, the error is one the neighbouring images share (docs/accuracy.md, 2026-12-22).
 
@@ -35,11 +35,10 @@ from sfm_truth import build_scene, sfm_model  # noqa: E402
 from posesplat.ba import with_cameras  # noqa: E402
 from posesplat.config import apply_overrides, load_config  # noqa: E402
 from posesplat.environment import describe, print_results  # noqa: E402
-from posesplat.lm import levenberg_marquardt  # noqa: E402
 from posesplat.metrics import pose_errors  # noqa: E402
 from posesplat.refiner import Refiner  # noqa: E402
 from posesplat.scene import Scene  # noqa: E402
-from posesplat.stages import camera_jacobian, camera_residual  # noqa: E402
+from posesplat.stages import CameraLM  # noqa: E402
 
 # the splats grow with every camera held (the warm-up past the end), never restarted, no tracks
 HELD = ["splats.restart_at=[]", "cameras.final_ba=none", "cameras.track_weight=0", "cameras.warmup=1000000",
@@ -62,27 +61,6 @@ def _halves_errors(rec: pycolmap.Reconstruction, truth: pycolmap.Reconstruction,
     return out
 
 
-def fit_held_out_poses(r: Refiner, held: list[int], iterations: int) -> None:
-    """Each image of ``held``'s pose by LM against the splats as they are (its intrinsics held)."""
-    cams = r.cams
-    with torch.no_grad():
-        for index in held:
-            target = r.target_image(index, 1)
-            weights = r.loss_weights(index, 1, target)
-
-            def residual(x: torch.Tensor, index=index, target=target, weights=weights):
-                cams.pose_delta[index] = x
-                return camera_residual(r, index, target, weights)
-
-            def jacobian(x: torch.Tensor, index=index, target=target, weights=weights):
-                cams.pose_delta[index] = x
-                return camera_jacobian(r, index, target, weights)
-
-            x, _, _ = levenberg_marquardt(residual, cams.pose_delta[index].detach().clone(), iterations=iterations,
-                                          jacobian=jacobian)
-            cams.pose_delta[index] = x
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scene", default="fox", choices=("fox", "garden", "tiny"))
@@ -101,6 +79,7 @@ def main(argv=None) -> int:
     truth = pycolmap.Reconstruction(str(folder / "truth"))
     densify_until = max(1, int(0.83 * a.steps))  # the default's 2500 of 3000
     cfg = apply_overrides(load_config(None), HELD + [f"optim.steps={a.steps}", f"optim.threads={a.threads}",
+                                                     f"cameras.lm_iterations={a.lm_iterations}",
                                                      f"splats.densify_from={min(200, densify_until)}",
                                                      f"splats.densify_until={densify_until}"] + a.sets)
     scene = Scene.load(model, folder / "images", downscale=cfg.data.downscale, min_long_side=cfg.data.min_long_side)
@@ -122,7 +101,8 @@ def main(argv=None) -> int:
         r.step = step
         r.train_step(step, queue.pop())
     t_fit = time.perf_counter()
-    fit_held_out_poses(r, halves["held_out"], a.lm_iterations)
+    r.cams.set_fixed_images(halves["trained"])  # the pose LM stage then fits the held-out half alone
+    CameraLM().poses(r)
     after = _halves_errors(model_now(), truth, names, halves)
     doc = {"benchmark": "cross_fit", "scene": a.scene, "variant": a.variant, "steps": a.steps,
            "lm_iterations": a.lm_iterations, "sets": a.sets, "images": len(names),

@@ -61,12 +61,7 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     th2 = (theta * theta).sum(-1)
     small = th2 < _SMALL_THETA2
     n_small = int(small.sum())
-    if n_small == small.numel():  # one branch for all: only it is computed, the same values and gradients
-        t2, t4, t6 = th2, th2 * th2, th2 * th2 * th2
-        A = 1 - t2 / 6 + t4 / 120 - t6 / 5040
-        B = 0.5 - t2 / 24 + t4 / 720 - t6 / 40320
-        C = 1.0 / 6 - t2 / 120 + t4 / 5040 - t6 / 362880
-    elif n_small == 0:  # (th2_safe kept: the gradients reach th2 summed in the same order)
+    if n_small < small.numel():  # the closed form (a safe value where small)
         th2_safe = torch.where(small, torch.ones_like(th2), th2)
         th = torch.sqrt(th2_safe)
         s = torch.sin(th)
@@ -74,15 +69,15 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
         half = torch.sin(0.5 * th)
         B = 2 * half * half / th2_safe
         C = (th - s) / (th2_safe * th)
-    else:
-        th2_safe = torch.where(small, torch.ones_like(th2), th2)
-        th = torch.sqrt(th2_safe)
-        s = torch.sin(th)
+    if n_small:  # the Taylor series; only where some angle is small (the same values and gradients)
         t2, t4, t6 = th2, th2 * th2, th2 * th2 * th2
-        A = torch.where(small, 1 - t2 / 6 + t4 / 120 - t6 / 5040, s / th)
-        half = torch.sin(0.5 * th)
-        B = torch.where(small, 0.5 - t2 / 24 + t4 / 720 - t6 / 40320, 2 * half * half / th2_safe)
-        C = torch.where(small, 1.0 / 6 - t2 / 120 + t4 / 5040 - t6 / 362880, (th - s) / (th2_safe * th))
+        As = 1 - t2 / 6 + t4 / 120 - t6 / 5040
+        Bs = 0.5 - t2 / 24 + t4 / 720 - t6 / 40320
+        Cs = 1.0 / 6 - t2 / 120 + t4 / 5040 - t6 / 362880
+        if n_small == small.numel():
+            A, B, C = As, Bs, Cs
+        else:
+            A, B, C = torch.where(small, As, A), torch.where(small, Bs, B), torch.where(small, Cs, C)
     K = so3_hat(theta)
     K2 = _mm(K, K)
     eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand_as(K)

@@ -436,18 +436,21 @@ class Refiner:
             return torch.ones_like(self.lone_cameras)
         return self.lone_cameras if self._lone_held(step) else torch.zeros_like(self.lone_cameras)
 
+    def _last_restart(self, step: int) -> Optional[int]:
+        """The latest splat restart at or before ``step``, or None before the first."""
+        return max([r for r in self.restart_steps if r <= step], default=None)
+
     def _held_after_restart(self, step: int) -> bool:
         """Whether every camera holds at ``step``: within ``cameras.restart_hold`` steps of a restart."""
-        hold = self.cfg.cameras.restart_hold
-        last = max([r for r in self.restart_steps if r <= step], default=None)
-        return bool(hold) and last is not None and step - last < hold
+        last = self._last_restart(step)
+        return last is not None and step - last < self.cfg.cameras.restart_hold
 
     def _lone_held(self, step: int) -> bool:
         """Whether the intrinsics of cameras seen by one image hold at ``step``: for
         ``cameras.lone_camera_warmup`` steps after the splats start, at step 0 or at a restart."""
         if not bool(self.lone_cameras.any()):
             return False
-        start = max([0] + [r for r in self.restart_steps if r <= step])
+        start = self._last_restart(step) or 0
         return step - start < self.cfg.cameras.lone_camera_warmup
 
     def reject(self, step: int, index: int, why: str) -> None:
