@@ -68,6 +68,7 @@ cameras:
   keypoint_patch_radius: 5  # [1, 50] px: the patch aligned is (2r+1)^2 photo pixels
   keypoint_max_shift: 2.0   # (0.0, 1000.0] px: a keypoint that would move further keeps its SfM position
   keypoint_min_ncc: 0.8     # [-1.0, 1.0] so does one whose aligned patch correlates less with the reference's
+  keypoint_plane: facing    # facing | points: the surface a reference patch is mapped on: facing its camera, or the nearest points'
   track_weight: 0.05      # [0.0, 1e6] the model's keypoints in the loss too: weight x mean Huber (2 px) reprojection cost of
                           # the image's keypoints against its tracks' points (triangulated afresh at each restart); without
                           # it the photometric fit moves the principal point 0.6-2.3 px away from the initial adjustment's

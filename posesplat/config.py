@@ -205,6 +205,9 @@ class CamerasConfig:
     keypoint_patch_radius: int = _f(5, 1, 50)  # px: the aligned patch is (2r+1)^2 photo pixels
     keypoint_max_shift: float = _f(2.0, 0.0, 1000.0, lo_open=True)  # px: a keypoint that would move further stays
     keypoint_min_ncc: float = _f(0.8, -1.0, 1.0)  # a keypoint whose aligned patch correlates less stays
+    # the plane a reference patch is mapped on into the other photos: facing its camera, or the
+    # surface through the 16 nearest points (their least-variance axis); facing | points
+    keypoint_plane: Literal["facing", "points"] = "facing"
     # the model's keypoints in the photometric loss too: this weight x the mean Huber cost (full-
     # resolution pixels, 2 px) of the image's reprojection residuals against its tracks' points
     # (held, triangulated afresh at each splat restart); pulls the cameras to the tracks where the

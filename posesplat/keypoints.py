@@ -22,7 +22,7 @@ reduced along fixed small axes: the same bytes whatever the thread count.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Literal
 
 import cv2
 import numpy as np
@@ -32,7 +32,7 @@ import torch.nn.functional as F
 
 from .io import image_pose, pinhole_intrinsics
 
-__all__ = ["KeypointOptions", "refine_keypoints"]
+__all__ = ["KeypointOptions", "point_normals", "refine_keypoints"]
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,9 @@ class KeypointOptions:
     ``max_shift_px``: a keypoint moved further is left where SfM put it; ``min_ncc``: so is one whose
     aligned patch correlates less with the reference's; ``min_texture``: so is a track whose
     reference patch's structure tensor has a smaller eigenvalue (mean squared gradient, intensity
-    units of [0, 1] per pixel, squared)."""
+    units of [0, 1] per pixel, squared); ``plane``: the surface the reference patch lies on when it
+    is mapped into the other photos, ``"facing"`` the reference camera or ``"points"``, through the
+    model's nearest points (:func:`point_normals`)."""
 
     patch_radius: int = 5
     blur_sigma: float = 1.0
@@ -51,6 +53,7 @@ class KeypointOptions:
     min_ncc: float = 0.8
     min_texture: float = 1e-4
     affine: bool = False
+    plane: Literal["facing", "points"] = "facing"
 
 
 def _grey(img: np.ndarray, sigma: float) -> np.ndarray:
@@ -126,7 +129,20 @@ def _tracks(rec: pycolmap.Reconstruction, image_ids: list[int], centres: np.ndar
                   np.array(track, dtype=np.int64), np.array(ref, dtype=np.int64), np.array(xyz).reshape(-1, 3))
 
 
-def _local_affines(tr: _Track, V: np.ndarray, K: np.ndarray) -> np.ndarray:
+def point_normals(xyz: np.ndarray, k: int = 16) -> np.ndarray:
+    """[P,3] unit normals of the surface through each point: the least-variance axis of its ``k``
+    nearest points (sign arbitrary)."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(xyz))
+    _, nn = cKDTree(xyz).query(xyz, k=k)
+    nb = xyz[nn] - xyz[nn].mean(1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("pki,pkj->pij", nb, nb))
+    return vecs[:, :, 0]
+
+
+def _local_affines(tr: _Track, V: np.ndarray, K: np.ndarray, normals: np.ndarray | None = None,
+                   min_cos: float = 0.3) -> np.ndarray:
     """[M,2,2]: d(pixel in the observation's photo) / d(pixel in its reference's photo) on the plane
     through the 3D point facing the reference camera (pinhole; the distortion's local stretch is
     left out). V [N,4,4] world-to-camera, K [N,4] (fx, fy, cx, cy) per image."""
@@ -137,6 +153,17 @@ def _local_affines(tr: _Track, V: np.ndarray, K: np.ndarray) -> np.ndarray:
     Kr = K[tr.img[r]]
     # world offset of one reference pixel along u and v, on the fronto-parallel plane at the point
     dX = np.stack([Rr[:, 0] * (depth_r / Kr[:, 0])[:, None], Rr[:, 1] * (depth_r / Kr[:, 1])[:, None]], axis=2)  # [M,3,2]
+    if normals is not None:  # on the plane of the point's normal instead: Y = c + s d, n.(Y - X) = 0
+        n = normals[tr.track]
+        c_r = -np.einsum("mji,mj->mi", Rr, tr_)
+        ray = X - c_r
+        ray = ray / np.linalg.norm(ray, axis=1, keepdims=True)
+        cos = np.abs(np.einsum("mi,mi->m", n, ray))
+        use = cos >= min_cos  # a plane seen edge-on from the reference keeps the fronto-parallel map
+        nd = np.einsum("mi,mi->m", n, ray)
+        P = np.eye(3)[None] - ray[:, :, None] * n[:, None, :] / np.where(use, nd, 1.0)[:, None, None]
+        dXn = np.einsum("mij,mjk->mik", P, dX)
+        dX = np.where(use[:, None, None], dXn, dX)
     R, t = V[tr.img, :3, :3], V[tr.img, :3, 3]
     Xc = np.einsum("mij,mj->mi", R, X) + t
     z = Xc[:, 2]
@@ -171,7 +198,9 @@ def refine_keypoints(rec: pycolmap.Reconstruction, read_image: Callable[[str], n
     uv = torch.stack(torch.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)  # [S,2] (du, dv)
     w = torch.exp(-(uv**2).sum(1) / (2.0 * (0.5 * r + 0.5) ** 2))  # centre-weighted window
     S = len(uv)
-    A = torch.from_numpy(_local_affines(tr, V, K))
+    if options.plane not in ("facing", "points"):
+        raise ValueError(f"KeypointOptions.plane: facing or points, got {options.plane!r}")
+    A = torch.from_numpy(_local_affines(tr, V, K, point_normals(tr.xyz) if options.plane == "points" else None))
     xy0 = torch.from_numpy(tr.xy)
     is_ref = np.zeros(M, dtype=bool)
     is_ref[tr.ref] = True

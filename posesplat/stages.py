@@ -89,7 +89,7 @@ class InitialAdjustment(Stage):
         if c.keypoints != "none" and len(rec.points3D) > 0:
             t0 = time.perf_counter()
             opts = KeypointOptions(patch_radius=c.keypoint_patch_radius, max_shift_px=c.keypoint_max_shift,
-                                   min_ncc=c.keypoint_min_ncc)
+                                   min_ncc=c.keypoint_min_ncc, plane=c.keypoint_plane)
             moved, ka = refine_keypoints(rec, scene.read_photo, opts)
             r.keypoints_s = time.perf_counter() - t0  # in the report's time_s, with the other timings
         if c.initial_ba == "none":

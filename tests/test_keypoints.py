@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from posesplat.demo import _look_at  # world-to-camera, OpenCV axes, up = -y
-from posesplat.keypoints import KeypointOptions, refine_keypoints
+from posesplat.keypoints import KeypointOptions, point_normals, refine_keypoints
 
 W, H, F = 240, 180, 220.0
 K = (F, F, 121.3, 88.6)
@@ -168,6 +168,27 @@ def test_both_warps_recover_the_keypoints(affine):
     rec, poses, _ = _SCENE
     out, _ = refine_keypoints(rec, _reader(), KeypointOptions(affine=affine))
     assert np.median(_consistency_errors(out, poses)) < 0.05
+
+
+def test_the_normals_of_points_on_a_plane_are_the_planes():
+    _, _, X = _SCENE
+    n = point_normals(X)
+    assert np.abs(n[:, 2]).min() > 1 - 1e-12  # the points lie on z = 0, jittered within it
+
+
+def test_the_points_plane_maps_a_slanted_patch_better_than_the_facing_one():
+    """The cameras see the plane 15-20 degrees off its normal: a translation-only warp of a patch
+    mapped through the plane the points lie on lands nearer the truth than through the plane facing
+    the reference camera (measured: median 0.023 px against 0.034)."""
+    rec, poses, _ = _SCENE
+    err = {p: np.median(_consistency_errors(refine_keypoints(rec, _reader(), KeypointOptions(plane=p))[0], poses))
+           for p in ("facing", "points")}
+    assert err["points"] < 0.8 * err["facing"]
+
+
+def test_an_unknown_plane_is_refused():
+    with pytest.raises(ValueError, match="plane"):
+        refine_keypoints(_SCENE[0], _reader(), KeypointOptions(plane="tilted"))
 
 
 def _plane_refiner(tmp_path, flat: bool):
