@@ -191,7 +191,7 @@ def test_an_unknown_plane_is_refused():
         refine_keypoints(_SCENE[0], _reader(), KeypointOptions(plane="tilted"))
 
 
-def _plane_refiner(tmp_path, flat: bool):
+def _plane_refiner(tmp_path, flat: bool, sets: tuple[str, ...] = ()):
     import cv2
 
     from posesplat.config import apply_overrides, load_config
@@ -204,7 +204,7 @@ def _plane_refiner(tmp_path, flat: bool):
     for i, T in enumerate(poses):
         cv2.imwrite(str(tmp_path / "images" / f"im{i}.png"), _render(T, flat))
     rec.write_text(str(tmp_path / "sparse"))
-    cfg = apply_overrides(load_config(None), ["optim.threads=1", "cameras.focal=false", "cameras.principal_point=false"])
+    cfg = apply_overrides(load_config(None), ["optim.threads=1", "cameras.focal=false", "cameras.principal_point=false", *sets])
     return Refiner(Scene.load(tmp_path / "sparse", tmp_path / "images"), cfg)
 
 
@@ -222,6 +222,16 @@ def test_the_pipeline_adopts_the_aligned_keypoints_only_where_the_adjustment_fit
     else:
         assert ka["adopted"] and ka["reprojection_px_with"] < 0.5 * ka["reprojection_px_without"]
         assert np.median(_consistency_errors(r.scene.reconstruction, poses)) < 0.05
+
+
+def test_the_configs_keypoint_plane_reaches_the_alignment(tmp_path):
+    rec, _, _ = _SCENE
+    r = _plane_refiner(tmp_path, False, ("cameras.keypoint_plane=points",))
+    assert r.initial_ba_report["keypoints"]["options"]["plane"] == "points"
+    want = {p: _keypoints(refine_keypoints(rec, _reader(), KeypointOptions(plane=p))[0]) for p in ("points", "facing")}
+    got = _keypoints(r.scene.reconstruction)
+    assert all(np.array_equal(got[i], want["points"][i]) for i in got)
+    assert not all(np.array_equal(got[i], want["facing"][i]) for i in got)
 
 
 @pytest.mark.slow
