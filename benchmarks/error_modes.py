@@ -45,6 +45,7 @@ sys.path.insert(0, str(ROOT))  # the checkout this script lies in, not another i
 
 import pycolmap  # noqa: E402
 
+from posesplat.cameras import so3_hat, so3_log  # noqa: E402
 from posesplat.environment import describe, print_results  # noqa: E402
 from posesplat.io import image_pose, set_image_pose  # noqa: E402
 from posesplat.metrics import align_sim3, camera_centers, pose_errors  # noqa: E402
@@ -54,27 +55,15 @@ SHARES = (1, 2, 3, 5, 10, 20)
 MODELS = {"PINHOLE": 4, "SIMPLE_PINHOLE": 3, "SIMPLE_RADIAL": 4}
 
 
-def _hat(w: torch.Tensor) -> torch.Tensor:
-    z = torch.zeros_like(w[..., 0])
-    return torch.stack([torch.stack([z, -w[..., 2], w[..., 1]], -1), torch.stack([w[..., 2], z, -w[..., 0]], -1),
-                        torch.stack([-w[..., 1], w[..., 0], z], -1)], -2)
-
-
 def so3_exp(w: torch.Tensor) -> torch.Tensor:
-    """[...,3] rotation vectors -> [...,3,3] (float64)."""
+    """[...,3] rotation vectors -> [...,3,3] (float64). Not posesplat.cameras.se3_exp: that one
+    branches on how many angles are small, which torch.func's vmap and jacrev cannot trace."""
     th = w.norm(dim=-1)[..., None, None]
-    K = _hat(w)
+    K = so3_hat(w)
     small = th < 1e-8
     a = torch.where(small, 1 - th ** 2 / 6, torch.sin(th) / th.clamp_min(1e-8))
     b = torch.where(small, 0.5 - th ** 2 / 24, (1 - torch.cos(th)) / th.clamp_min(1e-8) ** 2)
     return torch.eye(3, dtype=w.dtype) + a * K + b * K @ K
-
-
-def so3_log(R: np.ndarray) -> np.ndarray:
-    c = float(np.clip((np.trace(R) - 1) / 2, -1, 1))
-    th = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return w * (0.5 if th < 1e-9 else th / (2 * math.sin(th)))
 
 
 def _project(kin: torch.Tensor, model: str, pc: torch.Tensor) -> torch.Tensor:
@@ -161,7 +150,7 @@ def error_vector(tr: Tracks, rec: pycolmap.Reconstruction, truth: pycolmap.Recon
         C = -T[:3, :3].T @ T[:3, 3]
         R1 = T[:3, :3] @ sim.rotation.T
         t1 = -R1 @ (sim.scale * sim.rotation @ C + sim.translation)
-        w = so3_log(R1 @ tr.R[n].numpy().T)
+        w = so3_log(torch.from_numpy(R1 @ tr.R[n].numpy().T)).numpy()
         e += [*w, *(t1 - so3_exp(torch.tensor(w)).numpy() @ tr.t[n].numpy())]
     tcam = next(iter(truth.cameras.values()))
     fi, pi = list(tcam.focal_length_idxs()), list(tcam.principal_point_idxs())

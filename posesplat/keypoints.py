@@ -55,6 +55,10 @@ class KeypointOptions:
     affine: bool = False
     plane: Literal["facing", "points"] = "facing"
 
+    def __post_init__(self):
+        if self.plane not in ("facing", "points"):
+            raise ValueError(f"KeypointOptions.plane: facing or points, got {self.plane!r}")
+
 
 def _grey(img: np.ndarray, sigma: float) -> np.ndarray:
     """[H,W] float64 in [0,1], blurred: the photo as the alignment sees it."""
@@ -144,8 +148,9 @@ def point_normals(xyz: np.ndarray, k: int = 16) -> np.ndarray:
 def _local_affines(tr: _Track, V: np.ndarray, K: np.ndarray, normals: np.ndarray | None = None,
                    min_cos: float = 0.3) -> np.ndarray:
     """[M,2,2]: d(pixel in the observation's photo) / d(pixel in its reference's photo) on the plane
-    through the 3D point facing the reference camera (pinhole; the distortion's local stretch is
-    left out). V [N,4,4] world-to-camera, K [N,4] (fx, fy, cx, cy) per image."""
+    through the 3D point facing the reference camera, or normal to ``normals`` [P,3] (per track)
+    where the reference sees that plane with |cos| >= ``min_cos`` (pinhole; the distortion's local
+    stretch is left out). V [N,4,4] world-to-camera, K [N,4] (fx, fy, cx, cy) per image."""
     r = tr.ref[tr.track]  # each observation's reference observation
     X = tr.xyz[tr.track]
     Rr, tr_ = V[tr.img[r], :3, :3], V[tr.img[r], :3, 3]
@@ -158,9 +163,8 @@ def _local_affines(tr: _Track, V: np.ndarray, K: np.ndarray, normals: np.ndarray
         c_r = -np.einsum("mji,mj->mi", Rr, tr_)
         ray = X - c_r
         ray = ray / np.linalg.norm(ray, axis=1, keepdims=True)
-        cos = np.abs(np.einsum("mi,mi->m", n, ray))
-        use = cos >= min_cos  # a plane seen edge-on from the reference keeps the fronto-parallel map
         nd = np.einsum("mi,mi->m", n, ray)
+        use = np.abs(nd) >= min_cos  # a plane seen edge-on from the reference keeps the fronto-parallel map
         P = np.eye(3)[None] - ray[:, :, None] * n[:, None, :] / np.where(use, nd, 1.0)[:, None, None]
         dXn = np.einsum("mij,mjk->mik", P, dX)
         dX = np.where(use[:, None, None], dXn, dX)
@@ -198,8 +202,6 @@ def refine_keypoints(rec: pycolmap.Reconstruction, read_image: Callable[[str], n
     uv = torch.stack(torch.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)  # [S,2] (du, dv)
     w = torch.exp(-(uv**2).sum(1) / (2.0 * (0.5 * r + 0.5) ** 2))  # centre-weighted window
     S = len(uv)
-    if options.plane not in ("facing", "points"):
-        raise ValueError(f"KeypointOptions.plane: facing or points, got {options.plane!r}")
     A = torch.from_numpy(_local_affines(tr, V, K, point_normals(tr.xyz) if options.plane == "points" else None))
     xy0 = torch.from_numpy(tr.xy)
     is_ref = np.zeros(M, dtype=bool)
