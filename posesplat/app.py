@@ -43,7 +43,7 @@ from .errors import DiskFullError, InputError
 from .log import logger as log
 from .report import SCHEMA_VERSION, Report
 
-__all__ = ["refine", "Result", "SCHEMA_VERSION", "DEMO_OVERRIDES", "demo_config", "run_refine", "launch_workers", "write_model", "checkpoint_path", "demo_scene", "is_user_error",
+__all__ = ["refine", "Result", "SCHEMA_VERSION", "DEMO_OVERRIDES", "demo_config", "run_refine", "launch_workers", "RANK0_STATUS_ENV", "write_model", "checkpoint_path", "demo_scene", "is_user_error",
            "write_json", "received_signals", "check_out"]
 
 
@@ -274,6 +274,8 @@ def run_refine(model: Path, images: Path, out: Path, cfg, *, quiet: bool = False
 
 #: set for the workers of ``--workers N``
 LOCAL_WORKERS_ENV = "POSESPLAT_LOCAL_WORKERS"
+#: the file where rank 0 of ``--workers N`` leaves its exit status (the launcher's, once stopped by a signal)
+RANK0_STATUS_ENV = "POSESPLAT_RANK0_STATUS"
 
 
 def launch_workers(n: int, argv: Sequence[str]) -> int:
@@ -295,6 +297,8 @@ def launch_workers(n: int, argv: Sequence[str]) -> int:
                           rdzv_backend="c10d", rdzv_endpoint="localhost:0", max_restarts=0, monitor_interval=0.2,
                           start_method="spawn")
     os.environ[LOCAL_WORKERS_ENV] = "1"  # the workers' inputs are this machine's: rank 0 alone says what is wrong
+    status = Path(tempfile.gettempdir()) / f"posesplat-{config.run_id}.status"
+    os.environ[RANK0_STATUS_ENV] = str(status)
     try:
         elastic_launch(config, sys.executable)("-m", "posesplat.cli", *argv)
     except ChildFailedError as e:
@@ -306,7 +310,20 @@ def launch_workers(n: int, argv: Sequence[str]) -> int:
               file=sys.stderr)
         return 2
     except SignalException as e:
+        # the launcher passed the signal on and waited for the workers; rank 0 said what it did,
+        # unless it had ended already or was killed first
+        said = status.read_text().strip() if status.is_file() else ""
+        if said == "0":
+            print("refine-cameras: interrupted after the workers had finished; the outputs were written",
+                  file=sys.stderr)
+        elif not said:
+            print(f"refine-cameras: interrupted; the workers were stopped before they ended (signal "
+                  f"{int(e.sigval)}); no output was written", file=sys.stderr)
         return 128 + int(e.sigval)
+    finally:  # the workers are gone and said what happened: a late Ctrl-C does not change the status
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+        status.unlink(missing_ok=True)
     return 0
 
 

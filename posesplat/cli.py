@@ -14,6 +14,7 @@ Bad input gives one line on stderr naming the file and the problem, and exit sta
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import sys
@@ -24,6 +25,7 @@ from typing import Optional, Sequence
 from .app import (
     DEMO_OVERRIDES,
     LOCAL_WORKERS_ENV,
+    RANK0_STATUS_ENV,
     check_out,
     checkpoint_path,
     demo_scene,
@@ -100,13 +102,20 @@ def _print_comparison(report: dict) -> None:
 
 
 def main_refine(argv: Sequence[str]) -> int:
+    code = 2
     try:
         _sigterm_as_interrupt()
-        return _main_refine(argv)
+        code = _main_refine(argv)
     except KeyboardInterrupt:  # a stop before _main_refine's own handling began
         if os.environ.get("RANK", "0") == "0":
             print("refine-cameras: interrupted; no output was written", file=sys.stderr)
-        return _signal_status()
+        code = _signal_status()
+    finally:
+        status = os.environ.get(RANK0_STATUS_ENV)
+        if status and os.environ.get("RANK") == "0":  # for the launcher, should a signal stop it
+            with contextlib.suppress(OSError):
+                Path(status).write_text(f"{code}\n")
+    return code
 
 
 def _sigterm_as_interrupt() -> None:

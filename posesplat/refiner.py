@@ -532,17 +532,19 @@ class Refiner:
                 picks.append(self.order.pop())
             info = self.train_step(step, picks[self.world.rank])
             self.step = step + 1
-            if self.world.size > 1:
-                self._stop = self.world.any(self._stop)  # every rank stops at the same step
             self.elapsed = time.perf_counter() - t0
             info["elapsed_s"] = self.elapsed
             if self.on_step is not None:
                 self.on_step(self, info)
             if self.progress is not None:
                 self.progress(info)
-            if checkpoint is not None and (self._stop or (every and self.step % every == 0 and self.step < cfg.optim.steps)):
+            stop = self._stop  # read once: a signal during this step's checkpoint counts at the next step
+            if self.world.size > 1:
+                stop = self.world.any(stop)  # every rank stops at the same step
+                self._stop = self._stop or stop
+            if checkpoint is not None and (stop or (every and self.step % every == 0 and self.step < cfg.optim.steps)):
                 checkpoint(self)
-            if self._stop:
+            if stop:
                 raise Interrupted(f"stopped at step {self.step} of {cfg.optim.steps}")
         if self.world.size > 1:  # the ranks took the same steps: a difference here is a bug
             state = torch.cat([p.detach().double().reshape(-1) for p in self._trained_parameters()])
@@ -590,8 +592,14 @@ class Refiner:
         return self._stop
 
     def check_stop(self, where: str) -> None:
-        """After the steps: on a stop, checkpoint (the end of the steps) and raise Interrupted."""
-        if self._stop:
+        """After the steps: on a stop, checkpoint (the end of the steps) and raise Interrupted.
+        Data-parallel ranks agree on it (a collective: every rank calls it at the same points),
+        since a signal reaches them at different moments."""
+        stop = self._stop
+        if self.world.size > 1:
+            stop = self.world.any(stop)
+            self._stop = self._stop or stop
+        if stop:
             if self._checkpoint is not None:
                 self._checkpoint(self)
             raise Interrupted(f"stopped {where}, after all {self.cfg.optim.steps} steps")

@@ -246,8 +246,10 @@ class CameraLM(Stage):
         t0 = time.perf_counter()
         cams, world = r.cams, r.world
         done: dict[int, tuple] = {}
-        for index in range(world.rank, len(r.scene), world.size):
-            if not bool(cams.pose_free[index, 0]):
+        for first in range(0, len(r.scene), world.size):  # in rounds: every rank checks for a stop in each
+            r.check_stop("in the pose LM")
+            index = first + world.rank
+            if index >= len(r.scene) or not bool(cams.pose_free[index, 0]):
                 continue
             x0 = cams.pose_delta[index].detach().clone()
             target = r.target_image(index, 1)
@@ -261,7 +263,6 @@ class CameraLM(Stage):
                 cams.pose_delta[index] = x
                 return camera_jacobian(r, index, target, weights)
 
-            r.check_stop("in the pose LM")
             exact = r.cfg.cameras.lm_jacobian == "exact"
             x, before, after = levenberg_marquardt(residual, x0, iterations=r.cfg.cameras.lm_iterations,
                                                    jacobian=jacobian if exact else None)

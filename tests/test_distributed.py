@@ -4,6 +4,7 @@ environment): reruns byte for byte, agreement with one process, and a lost worke
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -202,3 +203,120 @@ def test_bad_input_under_two_workers_is_one_line(tmp_path, bad):
         assert r.returncode == 2, r.stderr
         assert len(r.stderr.splitlines()) == 1 and r.stderr.startswith("refine-cameras: error: "), r.stderr
         assert not (tmp_path / f"o{k}").exists()
+
+
+class _OneOfTwo:
+    """Stands in for one rank of two (posesplat.distributed.World's collectives, each logged): a
+    collective returns this rank's own value; ``after_any`` runs right after an agreement, as a
+    signal arriving then would."""
+
+    def __init__(self, rank: int):
+        self.rank, self.size, self.comm_s, self.calls, self.after_any = rank, 2, 0.0, [], None
+
+    main = property(lambda self: self.rank == 0)
+
+    def mean_grads(self, params):
+        self.calls.append("mean_grads")
+
+    def sum_(self, t):
+        self.calls.append("sum")
+        return t
+
+    max_ = sum_
+
+    def any(self, flag):
+        self.calls.append("any")
+        if self.after_any is not None:
+            self.after_any()
+        return bool(flag)
+
+    def gather(self, obj):
+        self.calls.append("gather")
+        return [obj, obj]
+
+    def same_everywhere(self, t):
+        return True
+
+    def broadcast(self, obj):
+        return obj
+
+
+def _refiner(demo, world, extra=()):
+    from posesplat.config import apply_overrides, load_config
+    from posesplat.refiner import Refiner
+    from posesplat.scene import Scene
+
+    cfg = apply_overrides(load_config(None), ["data.downscale=4", "optim.threads=1", "optim.steps=12",
+                                              "cameras.warmup=0", "splats.densify_from=1000",
+                                              "splats.densify_until=1000", "optim.coarse_to_fine=[1]",
+                                              "cameras.final_ba=none", *extra])
+    return Refiner(Scene.load(demo / "sparse" / "0", demo / "images", downscale=4), cfg, world=world)
+
+
+def test_a_signal_right_after_a_steps_agreement_stops_this_rank_at_the_next_one(demo):
+    """A stop that lands during step 7's agreement (a signal handled as the collective returns) is
+    neither lost (overwritten by the agreed "go on": the run went on past the launcher's 30 s and
+    was killed without a word) nor taken at step 7 by this rank alone (the other, agreed on going
+    on, would be in step 8's collectives while this one writes a checkpoint): both stop at step 8."""
+    from posesplat.refiner import Interrupted
+
+    world = _OneOfTwo(0)
+    r = _refiner(demo, world, ["cameras.warmup=100"])  # no evaluation (its gather is more than this stand-in's)
+    world.after_any = lambda: r.request_stop() if r.step == 7 else None
+    saved = []
+    with pytest.raises(Interrupted, match="stopped at step 8 of 12"):
+        r.run(checkpoint=lambda rr: saved.append(rr.step))
+    assert saved == [8]
+
+
+def test_every_rank_checks_for_a_stop_as_often_in_the_pose_lm(demo, monkeypatch):
+    """The pose LM shares the images out (rank k takes every second one from k); a stop is agreed
+    on in rounds, so both ranks meet in the same number of agreements."""
+    import posesplat.stages as stages
+
+    monkeypatch.setattr(stages, "levenberg_marquardt", lambda res, x0, **kw: (x0, 0.0, 0.0))
+    counts = []
+    for rank in (0, 1):
+        world = _OneOfTwo(rank)
+        r = _refiner(demo, world)
+        n = len(r.scene)
+        r.stage("pose LM").poses(r)
+        counts.append(world.calls.count("any"))
+    assert counts == [math.ceil(n / 2)] * 2, (counts, n)
+
+
+@pytest.mark.parametrize("rank0", ["0", "130", None], ids=["had-finished", "said-so", "was-killed"])
+def test_a_launcher_stopped_by_a_signal_says_what_rank_0_did(monkeypatch, capsys, rank0):
+    """The launcher passes a signal on and waits for the workers; rank 0 leaves its status where
+    the launcher reads it. Finished: the launcher says the outputs were written; stopped (it said
+    so itself): nothing more; gone without a status: the launcher's own line. Always 130."""
+    import torch.distributed.launcher.api as launcher
+    from torch.distributed.elastic.multiprocessing.api import SignalException
+
+    from posesplat.app import LOCAL_WORKERS_ENV, RANK0_STATUS_ENV, launch_workers
+
+    def fake_launch(config, entrypoint):
+        def run(*args):
+            if rank0 is not None:
+                Path(os.environ[RANK0_STATUS_ENV]).write_text(rank0 + "\n")
+            raise SignalException("stopped", signal.SIGINT)
+        return run
+
+    monkeypatch.setattr(launcher, "elastic_launch", fake_launch)
+    for name in (LOCAL_WORKERS_ENV, RANK0_STATUS_ENV):  # launch_workers sets them: restored afterwards
+        monkeypatch.delenv(name, raising=False)
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        assert launch_workers(2, ["refine", "--demo"]) == 130
+        status = Path(os.environ[RANK0_STATUS_ENV])
+    finally:  # it ignores them once the workers are gone
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    err = capsys.readouterr().err
+    want = {"0": "interrupted after the workers had finished; the outputs were written", "130": None,
+            None: "interrupted; the workers were stopped before they ended"}[rank0]
+    if want is None:
+        assert err == "", err
+    else:
+        assert len(err.splitlines()) == 1 and want in err, err
+    assert not status.exists(), "the status file stayed behind"
