@@ -21,13 +21,20 @@ In the same run, each of these is scored against the truth (``refine-cameras eva
   (``cameras.initial_ba=none``, ``track_weight=0``, ``final_ba=none``): how far the photometric fit
   wanders from the truth when it starts there, the floor below which it cannot place the cameras.
 
+One build decides little: three full rebuilds of one scene differed by up to 50 % for the same
+method. ``--seeds 0 1 2`` scores every method on several builds, each of the photos less
+``--drop`` (3) of them drawn with its seed and mapped again on one thread from the same features
+and matches (deterministic: the same seed gives the same build), and adds each metric's median
+and range over the builds and the per-build ratio to ``ba``.
+
 The scene (splats, photos, SfM) is built once into ``--cache`` (default
 ``~/.cache/posesplat/sfm_truth``; never inside the repository: the fox splats derive from the fox
 photos, whose licence forbids redistribution). Prints one JSON object; ``--md`` also writes a
 markdown table.
 
 usage: python benchmarks/sfm_truth.py --scene fox [--variants SIMPLE_RADIAL PINHOLE]
-           [--methods colmap ba posesplat posesplat_no_final_ba] [--parallel 2] [--set key=value ...]
+           [--methods colmap ba posesplat posesplat_no_final_ba] [--seeds 0 1 2 [--drop 3]]
+           [--parallel 2] [--set key=value ...]
            [--json out.json] [--md out.md]
 e.g.   python benchmarks/sfm_truth.py --scene garden --json benchmarks/results/sfm_truth-garden.json
 """
@@ -42,10 +49,12 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Optional
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # the checkout this script lies in, not another installed copy
 
+import numpy as np  # noqa: E402
 import pycolmap  # noqa: E402
 
 from posesplat.environment import describe, print_results  # noqa: E402
@@ -117,29 +126,69 @@ def build_scene(name: str, cache: Path):
     return scene, folder
 
 
-def sfm_model(folder: Path, variant: str, threads: int = 0) -> Path:
+def sfm_model(folder: Path, variant: str, threads: int = 0, seed: Optional[int] = None, drop: int = 3) -> Path:
     """pycolmap's SfM of the scene's photos with a ``variant`` camera (built once; ``threads`` 0:
-    all cores, whose mapper is not deterministic; 1: the same model every time)."""
-    model = folder / f"sfm-{variant}" / "sparse-input"
+    all cores, whose mapper is not deterministic; 1: the same model every time). With ``seed``:
+    another build, of the photos less ``drop`` of them drawn with that seed, the mapper alone run
+    again (on one thread: one model per seed) on the same features and matches, in
+    ``sfm-VARIANT-dropK-seedS``. (The mapper's own random seed changes nothing on these scenes:
+    garden's rotations agreed to 1e-10 deg between seeds.)"""
+    model = folder / _build_name(variant, seed, drop) / "sparse-input"
     if not (model / "cameras.bin").exists():
-        # another variant's features and matches where there are some: extraction and exhaustive
-        # matching are most of the SfM's time, and they do not depend on the camera model
-        dbs = sorted(folder.glob("sfm-*/work/database.db"))
-        done = [d for d in dbs if (d.parents[1] / "sparse-input" / "cameras.bin").exists()]
-        rec = run_sfm(folder / "images", folder / f"sfm-{variant}" / "work", camera_model=variant,
-                      threads=threads, database=done[0] if done else None)
+        if seed is not None:
+            sfm_model(folder, variant, threads)  # its features and matches
+            names = sorted(p.name for p in (folder / "images").iterdir() if p.is_file())
+            gone = set(np.random.default_rng(seed).choice(len(names), size=drop, replace=False).tolist())
+            rec = run_sfm(folder / "images", folder / _build_name(variant, seed, drop) / "work", camera_model=variant,
+                          threads=1, database=folder / f"sfm-{variant}" / "work" / "database.db",
+                          image_names=[n for k, n in enumerate(names) if k not in gone])
+        else:
+            # another variant's features and matches where there are some: extraction and exhaustive
+            # matching are most of the SfM's time, and they do not depend on the camera model
+            dbs = sorted(folder.glob("sfm-*/work/database.db"))
+            done = [d for d in dbs if (d.parents[1] / "sparse-input" / "cameras.bin").exists()
+                    and "-seed" not in d.parents[1].name]
+            rec = run_sfm(folder / "images", folder / f"sfm-{variant}" / "work", camera_model=variant,
+                          threads=threads, database=done[0] if done else None)
         model.mkdir(parents=True, exist_ok=True)
         rec.write_binary(str(model))
     return model
 
 
-def from_truth_model(folder: Path, variant: str, rec: pycolmap.Reconstruction, truth: pycolmap.Reconstruction) -> Path:
-    """The SfM model of ``variant`` with the true cameras (:func:`posesplat.truth.truth_start_model`; built once)."""
-    model = folder / f"sfm-{variant}" / "truth-start"
+def _build_name(variant: str, seed: Optional[int], drop: int = 3) -> str:
+    return f"sfm-{variant}" if seed is None else f"sfm-{variant}-drop{drop}-seed{seed}"
+
+
+def from_truth_model(build: Path, rec: pycolmap.Reconstruction, truth: pycolmap.Reconstruction) -> Path:
+    """The SfM model of the ``build`` folder with the true cameras (:func:`posesplat.truth.truth_start_model`; built once)."""
+    model = build / "truth-start"
     if not (model / "cameras.bin").exists():
         model.mkdir(parents=True, exist_ok=True)
         truth_start_model(rec, truth).write_binary(str(model))
     return model
+
+
+def across_builds(results: dict, builds: list[tuple[str, Optional[int]]]) -> dict:
+    """Per variant and method: each metric's median, min and max over the builds, and the
+    per-build ratio to ``ba`` (the method's error over the adjustment's on the same build)."""
+    out: dict[str, dict] = {}
+    for variant in dict.fromkeys(v for v, _ in builds):
+        rows = [results[_row_name(v, s)] for v, s in builds if v == variant]
+        methods = [m for m in METHODS if all(m in r for r in rows)]
+        table = out[variant] = {"builds": len(rows)}
+        for m in methods:
+            entry = table[m] = {}
+            for k in METRICS:
+                vals = [r[m][k] for r in rows]
+                entry[k] = {"median": float(np.median(vals)), "min": min(vals), "max": max(vals)}
+                if "ba" in methods:
+                    ratios = [r[m][k] / r["ba"][k] for r in rows]
+                    entry[k]["vs_ba"] = {"median": float(np.median(ratios)), "min": min(ratios), "max": max(ratios)}
+    return out
+
+
+def _row_name(variant: str, seed: Optional[int]) -> str:
+    return variant if seed is None else f"{variant} seed {seed}"
 
 
 def _scores(pred: pycolmap.Reconstruction, truth: pycolmap.Reconstruction) -> dict:
@@ -178,6 +227,11 @@ def main(argv=None) -> int:
     ap.add_argument("--label", default="", help="a name for the runs' folders, so other --set runs do not reuse them")
     ap.add_argument("--threads", type=int, default=1, help="kernel threads of each posesplat run")
     ap.add_argument("--sfm-threads", type=int, default=0, help="pycolmap's threads for the SfM (0: all; 1: deterministic)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S",
+                    help="score on several builds: per seed, the photos less --drop of them drawn with it, "
+                         "mapped again on one thread (the same features and matches); adds the medians, "
+                         "ranges and ratios to ba over the builds")
+    ap.add_argument("--drop", type=int, default=3, help="photos each --seeds build leaves out")
     ap.add_argument("--parallel", type=int, default=2, help="posesplat runs side by side")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--md", type=Path)
@@ -189,11 +243,13 @@ def main(argv=None) -> int:
     label = a.label or "default"
     results: dict[str, dict] = {}
     jobs = []
-    for variant in a.variants:
-        model = sfm_model(folder, variant, a.sfm_threads)
+    builds = [(v, s) for v in a.variants for s in (a.seeds or [None])]
+    for variant, seed in builds:
+        model = sfm_model(folder, variant, a.sfm_threads, seed, a.drop)
         rec = pycolmap.Reconstruction(str(model))
         cam = next(iter(rec.cameras.values()))
-        row = results[variant] = {"registered": rec.num_reg_images(), "of": len(scene.poses),
+        row = results[_row_name(variant, seed)] = {"registered": rec.num_reg_images(),
+                                                   "of": len(scene.poses) - (a.drop if seed is not None else 0),
                                   "points": len(rec.points3D), "colmap_camera": [float(v) for v in cam.params]}
         if "colmap" in a.methods:
             row["colmap"] = _scores(rec, truth)
@@ -215,9 +271,9 @@ def main(argv=None) -> int:
         for method, extra in (("posesplat", []), ("posesplat_no_final_ba", ["cameras.final_ba=none"]),
                               ("posesplat_from_truth", FROM_TRUTH)):
             if method in a.methods:
-                start = model if method != "posesplat_from_truth" else from_truth_model(folder, variant, rec, truth)
-                out = folder / f"sfm-{variant}" / f"{method}-{label}"
-                jobs.append((variant, method, start, out, sets + extra))
+                build = folder / _build_name(variant, seed, a.drop)
+                start = model if method != "posesplat_from_truth" else from_truth_model(build, rec, truth)
+                jobs.append((_row_name(variant, seed), method, start, build / f"{method}-{label}", sets + extra))
     with ThreadPoolExecutor(max(1, a.parallel)) as pool:
         futures = [(v, m, pool.submit(_posesplat, model, folder / "images", out, s, a.threads))
                    for v, m, model, out, s in jobs]
@@ -228,6 +284,9 @@ def main(argv=None) -> int:
     doc = {"benchmark": "sfm_truth", "scene": a.scene, "views": len(scene.poses),
            "size": [scene.width, scene.height], "true_camera": list(scene.K), "sets": sets, "label": label,
            "results": results, "environment": describe(a.threads), "total_s": time.perf_counter() - t_start}
+    if a.seeds:
+        doc["seeds"], doc["drop"] = a.seeds, a.drop
+        doc["across_builds"] = across_builds(results, builds)
     print_results(doc, a.json)
     if a.md:
         a.md.write_text(markdown(doc) + "\n")
@@ -248,6 +307,20 @@ def markdown(doc: dict) -> str:
                 t = r.get("time_s")
                 lines.append(f"| {m} | {r['rotation_deg']:.4g} | {r['translation_rel']:.4g} | {r['focal_pct']:.4g} | "
                              f"{r['pp_px']:.4g} | {'' if t is None else f'{t:.0f}'} |")
+    for variant, table in doc.get("across_builds", {}).items():
+        lines += ["", f"{variant} over {table['builds']} builds (each without {doc['drop']} photos, seeds "
+                  f"{doc['seeds']}): median [min, max]; "
+                  "below each, the error over ba's on the same build",
+                  "", "| cameras | rotation (deg) | translation | focal (%) | pp (px) |", "| --- | --- | --- | --- | --- |"]
+        for m in METHODS:
+            if m in table:
+                e = table[m]
+                lines.append(f"| {m} | " + " | ".join(f"{e[k]['median']:.4g} [{e[k]['min']:.3g}, {e[k]['max']:.3g}]"
+                                                      for k in METRICS) + " |")
+                if m != "ba" and "vs_ba" in e[METRICS[0]]:
+                    lines.append("| (over ba) | " + " | ".join(
+                        f"{e[k]['vs_ba']['median']:.2f}x [{e[k]['vs_ba']['min']:.2f}, {e[k]['vs_ba']['max']:.2f}]"
+                        for k in METRICS) + " |")
     return "\n".join(lines)
 
 

@@ -24,6 +24,7 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -239,7 +240,7 @@ def _recast_cameras(db_path: Path, camera_model: str) -> None:
     db = pycolmap.Database.open(str(db_path))
     try:
         for cam in db.read_all_cameras():
-            new = pycolmap.Camera.create(cam.camera_id, camera_model, cam.mean_focal_length(), cam.width, cam.height)
+            new = pycolmap.Camera.create_from_model_name(cam.camera_id, camera_model, cam.mean_focal_length(), cam.width, cam.height)
             new.has_prior_focal_length = cam.has_prior_focal_length
             db.update_camera(new)
     finally:
@@ -247,14 +248,16 @@ def _recast_cameras(db_path: Path, camera_model: str) -> None:
 
 
 def run_sfm(images: str | os.PathLike, work: str | os.PathLike, camera_model: str = "SIMPLE_RADIAL",
-            threads: int = 0, database: str | os.PathLike | None = None) -> pycolmap.Reconstruction:
+            threads: int = 0, database: str | os.PathLike | None = None,
+            image_names: Sequence[str] | None = None) -> pycolmap.Reconstruction:
     """pycolmap's SfM with its defaults on every photo of ``images``: SIFT features with one shared
     camera of ``camera_model``, exhaustive matching, incremental mapping. ``work`` (made afresh)
     holds the database and the mapper's models. ``database``: a feature database of these photos
     made by this function with another model, whose features and verified matches are taken
     instead of computing them again (the same as computing them: the cameras start alike, the
-    centre and no distortion), its cameras given ``camera_model``. Returns the model with the most
-    registered images."""
+    centre and no distortion), its cameras given ``camera_model``. ``image_names``: the mapper
+    reconstructs these photos alone (all by default). Returns the model with the most registered
+    images."""
     work = Path(work)
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
@@ -262,7 +265,7 @@ def run_sfm(images: str | os.PathLike, work: str | os.PathLike, camera_model: st
     if database is not None:
         shutil.copyfile(database, db)
         _recast_cameras(db, camera_model)
-        return _map(db, images, work, threads)
+        return _map(db, images, work, threads, image_names)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
     extraction = pycolmap.FeatureExtractionOptions()
@@ -274,12 +277,14 @@ def run_sfm(images: str | os.PathLike, work: str | os.PathLike, camera_model: st
     matching.num_threads = threads or -1
     matching.use_gpu = False
     pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
-    return _map(db, images, work, threads)
+    return _map(db, images, work, threads, image_names)
 
 
-def _map(db: Path, images, work: Path, threads: int) -> pycolmap.Reconstruction:
+def _map(db: Path, images, work: Path, threads: int, image_names=None) -> pycolmap.Reconstruction:
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = threads or -1
+    if image_names is not None:
+        options.image_names = list(image_names)
     models = pycolmap.incremental_mapping(db, images, work / "sparse", options=options)
     if not models:
         raise RuntimeError(f"pycolmap's SfM registered no model from {images}")

@@ -81,3 +81,36 @@ def test_the_truth_start_model_is_the_truth_and_its_run_is_scored(run):
     r = doc["results"]["PINHOLE"]["posesplat_from_truth"]
     assert r["images"] == 10 and all(math.isfinite(r[k]) for k in ("rotation_deg", "translation_rel", "focal_pct", "pp_px"))
     assert f"| posesplat_from_truth | {r['rotation_deg']:.4g} |" in run[1]
+
+
+def test_several_builds_each_leave_out_photos_and_are_summarised_against_ba(tmp_path):
+    """--seeds: per seed, a build of the photos less --drop of them (drawn with the seed, the same
+    ones every time), mapped again on the shared features; the summary holds each metric's median
+    over the builds and the per-build ratio to ba's."""
+    import numpy as np
+    import pycolmap
+
+    bench = load_benchmark("sfm_truth")
+    out = tmp_path / "r.json"
+    args = ["--scene", "tiny", "--cache", str(tmp_path / "cache"), "--variants", "PINHOLE", "--methods", "colmap",
+            "ba", "--seeds", "0", "1", "--drop", "2", "--sfm-threads", "1", "--json", str(out)]
+    assert bench.main(args) == 0
+    doc = json.loads(out.read_text())
+    rows = [doc["results"][f"PINHOLE seed {s}"] for s in (0, 1)]
+    names = []
+    for s, row in zip((0, 1), rows):
+        assert row["of"] == 8 and 3 <= row["registered"] <= 8
+        rec = pycolmap.Reconstruction(str(tmp_path / "cache" / "tiny" / f"sfm-PINHOLE-drop2-seed{s}" / "sparse-input"))
+        names.append({rec.image(i).name for i in rec.images})
+        assert len(names[-1]) <= 8
+    assert names[0] != names[1], "both seeds left out the same photos"
+    summary = doc["across_builds"]["PINHOLE"]
+    assert summary["builds"] == 2
+    for k in ("rotation_deg", "pp_px"):
+        assert summary["colmap"][k]["median"] == pytest.approx(np.median([r["colmap"][k] for r in rows]))
+        assert summary["colmap"][k]["vs_ba"]["max"] == pytest.approx(max(r["colmap"][k] / r["ba"][k] for r in rows))
+    # the same seed leaves out the same photos in a fresh cache
+    again = tmp_path / "again"
+    assert bench.main([*args[:2], "--cache", str(again), *args[4:-2], "--json", str(tmp_path / "r2.json")]) == 0
+    rec = pycolmap.Reconstruction(str(again / "tiny" / "sfm-PINHOLE-drop2-seed0" / "sparse-input"))
+    assert {rec.image(i).name for i in rec.images} == names[0]
