@@ -146,8 +146,7 @@ def sfm_model(folder: Path, variant: str, threads: int = 0, seed: Optional[int] 
             # another variant's features and matches where there are some: extraction and exhaustive
             # matching are most of the SfM's time, and they do not depend on the camera model
             dbs = sorted(folder.glob("sfm-*/work/database.db"))
-            done = [d for d in dbs if (d.parents[1] / "sparse-input" / "cameras.bin").exists()
-                    and "-seed" not in d.parents[1].name]
+            done = [d for d in dbs if (d.parents[1] / "sparse-input" / "cameras.bin").exists()]
             rec = run_sfm(folder / "images", folder / f"sfm-{variant}" / "work", camera_model=variant,
                           threads=threads, database=done[0] if done else None)
         model.mkdir(parents=True, exist_ok=True)
@@ -271,7 +270,7 @@ def main(argv=None) -> int:
         for method, extra in (("posesplat", []), ("posesplat_no_final_ba", ["cameras.final_ba=none"]),
                               ("posesplat_from_truth", FROM_TRUTH)):
             if method in a.methods:
-                build = folder / _build_name(variant, seed, a.drop)
+                build = model.parent  # sfm-VARIANT[-dropK-seedS]
                 start = model if method != "posesplat_from_truth" else from_truth_model(build, rec, truth)
                 jobs.append((_row_name(variant, seed), method, start, build / f"{method}-{label}", sets + extra))
     with ThreadPoolExecutor(max(1, a.parallel)) as pool:

@@ -538,10 +538,7 @@ class Refiner:
                 self.on_step(self, info)
             if self.progress is not None:
                 self.progress(info)
-            stop = self._stop  # read once: a signal during this step's checkpoint counts at the next step
-            if self.world.size > 1:
-                stop = self.world.any(stop)  # every rank stops at the same step
-                self._stop = self._stop or stop
+            stop = self._agreed_stop()  # every rank stops at the same step
             if checkpoint is not None and (stop or (every and self.step % every == 0 and self.step < cfg.optim.steps)):
                 checkpoint(self)
             if stop:
@@ -591,15 +588,21 @@ class Refiner:
     def stop_requested(self) -> bool:
         return self._stop
 
-    def check_stop(self, where: str) -> None:
-        """After the steps: on a stop, checkpoint (the end of the steps) and raise Interrupted.
-        Data-parallel ranks agree on it (a collective: every rank calls it at the same points),
-        since a signal reaches them at different moments."""
+    def _agreed_stop(self) -> bool:
+        """Whether to stop here, the same answer on every rank (a collective where there are several).
+        The flag is read once: a signal handled as the collective returns counts at the next check
+        instead of being overwritten by the agreed "go on"."""
         stop = self._stop
         if self.world.size > 1:
             stop = self.world.any(stop)
             self._stop = self._stop or stop
-        if stop:
+        return stop
+
+    def check_stop(self, where: str) -> None:
+        """After the steps: on a stop, checkpoint (the end of the steps) and raise Interrupted.
+        Data-parallel ranks agree on it (a collective: every rank calls it at the same points),
+        since a signal reaches them at different moments."""
+        if self._agreed_stop():
             if self._checkpoint is not None:
                 self._checkpoint(self)
             raise Interrupted(f"stopped {where}, after all {self.cfg.optim.steps} steps")
