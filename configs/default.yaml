@@ -104,6 +104,9 @@ cameras:
   final_ba_keypoints: input # with all, where the keypoint stage's keypoints were kept: the final poses from those (aligned)
                           # or re-adjusted to the model's own (input), every intrinsic held where the aligned ones put it
                           # (they pin the intrinsics, but bend the path: garden's translation 0.00037 -> 0.00027)
+  splat_tracks: 0         # [0, 1000000] with all: tracks from the splats added for the adjustment that frees the intrinsics,
+                          # this many corners per photo placed by the splats' depth and aligned on the photos (garden
+                          # through SfM: 0.071 -> 0.023 deg, 0.63 -> 0.35 px; fox's pp worse, 1.52 -> 1.82 px); 0 = none
   final_ba_splat_steps: 300  # [0, 1000000] splat-only steps after it, cameras held, so the splats fit the adjusted cameras
                           # (fox: 23.5 dB; 600 steps 23.7, 1200 23.9, each 300 about a minute on 2 cores)
   lone_pp_from_tracks: 1.0 # [0.0, 10000.0] with poses+focal: a camera one image alone sees (the others sharing theirs) takes its

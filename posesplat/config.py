@@ -264,6 +264,12 @@ class CamerasConfig:
     # intrinsics better but bend the path: through SfM, garden's translation 0.00037 -> 0.00027,
     # rotation 0.081 -> 0.074 deg; fox's 0.00159 -> 0.00144, 0.160 -> 0.161 deg; docs/accuracy.md)
     final_ba_keypoints: Literal["aligned", "input"] = "input"
+    # with final_ba all: tracks from the splats added to the model's for the adjustment that frees
+    # the intrinsics (posesplat.splat_tracks: this many corners per photo, placed by the splats'
+    # depth, projected into the other photos and aligned there on the photos). Through SfM, garden
+    # 0.071 -> 0.023 deg, pp 0.63 -> 0.35 px, but fox's pp 1.52 -> 1.82 px, and 3,000 corners lost
+    # garden's gain: not the default (docs/accuracy.md, 2026-12-24). 0 = none
+    splat_tracks: int = _f(0, 0, 1000000)
     final_ba_splat_steps: int = _f(300, 0, MAX_STEPS)  # splat-only steps after it, cameras held, so the splats fit them
     # with poses+focal: a camera that one image alone sees (the others sharing theirs) takes its
     # principal point from the tracks too where they pin it to this 1-sigma (full-resolution px) or

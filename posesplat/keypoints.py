@@ -181,12 +181,15 @@ def _local_affines(tr: _Track, V: np.ndarray, K: np.ndarray, normals: np.ndarray
 
 
 def refine_keypoints(rec: pycolmap.Reconstruction, read_image: Callable[[str], np.ndarray],
-                     options: KeypointOptions = KeypointOptions()) -> tuple[pycolmap.Reconstruction, dict]:
+                     options: KeypointOptions = KeypointOptions(),
+                     keep_unaligned: bool = True) -> tuple[pycolmap.Reconstruction, dict]:
     """A copy of ``rec`` with every track's keypoints aligned photometrically to its reference
     keypoint (see the module's docstring), and a report: how many moved, how far (px), why the
     others did not. ``read_image(name)`` returns the photo of image ``name`` at its camera's full
     resolution (OpenCV BGR or grey, any of uint8, uint16, float). The 3D points and cameras are
-    copied as they are; the keypoints moved are those of tracks of two images or more."""
+    copied as they are; the keypoints moved are those of tracks of two images or more.
+    ``keep_unaligned=False``: the observations neither aligned nor their track's reference leave
+    their tracks (a track left with one is deleted), for keypoints that are only projections."""
     image_ids = sorted(int(i) for i in rec.reg_image_ids())
     V = np.stack([image_pose(rec, iid) for iid in image_ids])
     K = np.array([pinhole_intrinsics(rec.camera(rec.image(iid).camera_id)) for iid in image_ids], dtype=np.float64)
@@ -296,6 +299,11 @@ def refine_keypoints(rec: pycolmap.Reconstruction, read_image: Callable[[str], n
             pts = out.image(iid).points2D  # a view: its points change in place
             for m in sel:
                 pts[int(tr.idx[m])].xy = new_np[m]
+    if not keep_unaligned:
+        for m in np.nonzero(~moved_np & ~is_ref)[0]:
+            if out.image(image_ids[tr.img[m]]).points2D[int(tr.idx[m])].has_point3D():
+                out.delete_observation(image_ids[tr.img[m]], int(tr.idx[m]))
+        report["points_left"] = len(out.points3D)
     report.update(moved=int(moved.sum()), kept=why,
                   shift_px={"median": float(shifts.median()) if len(shifts) else 0.0,
                             "p90": float(shifts.quantile(0.9)) if len(shifts) else 0.0})

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 import torch
@@ -27,11 +27,12 @@ from .cameras import rotation_angle_deg
 from .gauge import camera_similarity
 from .gaussians import active_sh_degree
 from .geometry import apply_sim3
-from .io import image_pose
+from .io import image_pose, pinhole_intrinsics
 from .keypoints import KeypointOptions, refine_keypoints
 from .lm import block_levenberg_marquardt, levenberg_marquardt
 from .ba import reprojection_errors, with_cameras
-from .render import render_jvp
+from .render import render, render_jvp
+from .splat_tracks import SplatTrackOptions, splat_tracks
 from .tracks import (
     adjust_everything,
     adjust_to_tracks,
@@ -66,6 +67,12 @@ class Stage:
         return f"{type(self).__name__}()"
 
 
+def keypoint_options(c) -> KeypointOptions:
+    """The keypoint alignment as ``cameras`` (a CamerasConfig) sets it."""
+    return KeypointOptions(patch_radius=c.keypoint_patch_radius, max_shift_px=c.keypoint_max_shift,
+                           min_ncc=c.keypoint_min_ncc, plane=c.keypoint_plane)
+
+
 class InitialAdjustment(Stage):
     """``cameras.keypoints`` and ``cameras.initial_ba``: the scene adopts its model with the
     keypoints aligned photometrically (:func:`posesplat.keypoints.refine_keypoints`), then
@@ -88,9 +95,7 @@ class InitialAdjustment(Stage):
         ka = moved = None
         if c.keypoints != "none" and len(rec.points3D) > 0:
             t0 = time.perf_counter()
-            opts = KeypointOptions(patch_radius=c.keypoint_patch_radius, max_shift_px=c.keypoint_max_shift,
-                                   min_ncc=c.keypoint_min_ncc, plane=c.keypoint_plane)
-            moved, ka = refine_keypoints(rec, scene.read_photo, opts)
+            moved, ka = refine_keypoints(rec, scene.read_photo, keypoint_options(c))
             r.keypoints_s = time.perf_counter() - t0  # in the report's time_s, with the other timings
         if c.initial_ba == "none":
             if ka is None:
@@ -392,6 +397,11 @@ class FinalAdjustment(Stage):
             r.ba_report.update(poses=False, focal=False, skipped="no tracks")
             return
         free_pp = c.final_ba == "all" and c.principal_point
+        if free_pp and c.splat_tracks > 0:
+            t0 = time.perf_counter()
+            start, rep = splat_tracks(start, self.depth_maps(r, start), r.scene.read_photo,
+                                      SplatTrackOptions(corners=c.splat_tracks), keypoint_options(c))
+            r.ba_report["splat_tracks"] = dict(rep, time_s=time.perf_counter() - t0)
         if free_pp:  # every shared camera's principal point too; lone ones follow lone_pp_from_tracks
             fixed_cameras = sorted(set(fixed_cameras) | {cid for k, cid in enumerate(cams.camera_ids)
                                                          if bool(r.lone_cameras[k])})
@@ -441,6 +451,23 @@ class FinalAdjustment(Stage):
             "rotation_moved_deg": {"median": float(np.median(moved)), "max": float(np.max(moved))},
             "focal_moved_pct": [float(v) for v in (100 * (cams.camera_intrinsics()[:, :2] / K0[:, :2] - 1)).abs().amax(1)],
         })
+
+    @staticmethod
+    def depth_maps(r: Refiner, rec) -> Callable[[int], tuple[np.ndarray, np.ndarray]]:
+        """Image id -> the splats' depth (camera z) and opacity [H,W] under ``rec``'s pinhole
+        camera of that image (its intrinsics without the distortion) at full resolution."""
+        means, quats, scales, opacities, _ = r.splats.render_args()
+
+        @torch.no_grad()
+        def depth(iid: int) -> tuple[np.ndarray, np.ndarray]:
+            V = torch.from_numpy(image_pose(rec, iid)).to(means.dtype)
+            cam = rec.camera(rec.image(iid).camera_id)
+            z = (means @ V[:3, :3].T + V[:3, 3])[:, 2:].expand(-1, 3).contiguous()
+            out = render(means, quats, scales, opacities, z, V,
+                         torch.tensor(pinhole_intrinsics(cam), dtype=means.dtype), cam.width, cam.height)
+            alpha = out.alpha.numpy()
+            return out.image[..., 0].numpy() / np.maximum(alpha, 1e-6), alpha
+        return depth
 
     @staticmethod
     def keypoints_adopted(r: Refiner) -> bool:

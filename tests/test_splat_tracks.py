@@ -1,0 +1,93 @@
+"""posesplat.splat_tracks: tracks placed by a depth map and aligned on the photos, on test_keypoints'
+textured plane seen by three exactly known cameras."""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+
+from posesplat.io import image_pose, set_image_pose
+from posesplat.keypoints import KeypointOptions
+from posesplat.splat_tracks import SplatTrackOptions, splat_tracks, with_added_tracks
+from test_keypoints import K, _SCENE, _consistency_errors, _reader
+
+W, H = 240, 180
+
+
+def _plane_depth(rec: pycolmap.Reconstruction):
+    """The exact depth (camera z) of the plane z = 0 under rec's camera of each image, opacity 1."""
+    def depth(iid: int):
+        T = image_pose(rec, iid)
+        u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+        d_cam = np.stack([(u - K[2]) / K[0], (v - K[3]) / K[1], np.ones_like(u)], -1)
+        R, t = T[:3, :3], T[:3, 3]
+        c = -R.T @ t
+        d = d_cam @ R
+        return (-c[2] / d[..., 2]), np.ones((H, W))  # z of the ray's point = s since d_cam has z = 1
+    return depth
+
+
+def _turned(rec: pycolmap.Reconstruction, iid: int, deg: float) -> pycolmap.Reconstruction:
+    """rec with image iid turned by deg about its camera's y axis."""
+    out = pycolmap.Reconstruction(rec)
+    a = np.radians(deg)
+    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    T = image_pose(out, iid)
+    T[:3] = Ry @ T[:3]
+    set_image_pose(out, iid, T)
+    return out
+
+
+def _new_tracks(base: pycolmap.Reconstruction, out: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
+    """out's points beyond base's, alone."""
+    alone = pycolmap.Reconstruction(out)
+    for pid in sorted(alone.points3D)[: len(base.points3D)]:
+        alone.delete_point3D(pid)
+    return alone
+
+
+def test_projected_corners_are_aligned_where_the_photos_agree():
+    rec, poses, _ = _SCENE
+    # image 2 turned by 0.3 deg (about 1.2 px in these photos): its projections are off, its photo is not
+    start = _turned(rec, 2, 0.3)
+    out, report = splat_tracks(start, _plane_depth(start), _reader(), SplatTrackOptions(corners=150, border_px=8),
+                               KeypointOptions(max_shift_px=3.0))
+    assert report["tracks"] > 50 and report["kept_tracks"] > 0.8 * report["tracks"]
+    assert len(out.points3D) == len(start.points3D) + report["kept_tracks"]
+    err = _consistency_errors(_new_tracks(start, out), poses)  # against the true cameras
+    # the same tracks where the turned camera projects them (no alignment step): a pixel off there
+    raw, _ = splat_tracks(start, _plane_depth(start), _reader(), SplatTrackOptions(corners=150, border_px=8),
+                          KeypointOptions(iterations=0, min_ncc=-1.0))  # every projection kept as it is
+    err_raw = _consistency_errors(_new_tracks(start, raw), poses)
+    print(np.percentile(err, [50, 75, 95]), np.percentile(err_raw, [50, 75, 95]))
+    assert np.percentile(err, 75) < 0.1 and np.percentile(err_raw, 75) > 0.8
+    # a track none of whose projections aligns is dropped, not kept where the cameras put it
+    none, _ = splat_tracks(start, _plane_depth(start), _reader(), SplatTrackOptions(corners=150, border_px=8),
+                           KeypointOptions(max_shift_px=1e-9))
+    assert len(none.points3D) == len(start.points3D)
+
+
+def test_no_corner_where_the_photo_is_flat_or_the_splats_are_transparent():
+    rec, _, _ = _SCENE
+    flat, report = splat_tracks(rec, _plane_depth(rec), _reader(flat=True))
+    assert report["corners"] == 0 and len(flat.points3D) == len(rec.points3D)
+    clear = lambda iid: (_plane_depth(rec)(iid)[0], np.zeros((H, W)))
+    _, report = splat_tracks(rec, clear, _reader())
+    assert report["corners"] == 0
+
+
+def test_added_tracks_keep_the_models_own():
+    rec, _, _ = _SCENE
+    iids = sorted(rec.reg_image_ids())
+    extra = [([(iids[0], np.array([10.5, 20.25])), (iids[2], np.array([30.0, 40.0]))], np.array([0.1, 0.2, 0.0]))]
+    out = with_added_tracks(rec, extra)
+    assert len(out.points3D) == len(rec.points3D) + 1
+    for (_, p), (_, q) in zip(sorted(rec.points3D.items()), sorted(out.points3D.items())):  # the model's, unchanged
+        assert np.array_equal(q.xyz, p.xyz)
+        for e, f in zip(sorted((e.image_id, e.point2D_idx) for e in p.track.elements),
+                        sorted((e.image_id, e.point2D_idx) for e in q.track.elements)):
+            assert e[0] == f[0]
+            assert np.array_equal(rec.image(e[0]).points2D[e[1]].xy, out.image(f[0]).points2D[f[1]].xy)
+    last = out.points3D[max(out.points3D)]
+    got = {int(e.image_id): np.array(out.image(e.image_id).points2D[e.point2D_idx].xy) for e in last.track.elements}
+    assert set(got) == {iids[0], iids[2]} and np.array_equal(got[iids[0]], [10.5, 20.25])
