@@ -104,9 +104,11 @@ cameras:
   final_ba_keypoints: input # with all, where the keypoint stage's keypoints were kept: the final poses from those (aligned)
                           # or re-adjusted to the model's own (input), every intrinsic held where the aligned ones put it
                           # (they pin the intrinsics, but bend the path: garden's translation 0.00037 -> 0.00027)
-  splat_tracks: 0         # [0, 1000000] with all: tracks from the splats added for the adjustment that frees the intrinsics,
-                          # this many corners per photo placed by the splats' depth and aligned on the photos (garden
-                          # through SfM: 0.071 -> 0.023 deg, 0.63 -> 0.35 px; fox's pp worse, 1.52 -> 1.82 px); 0 = none
+  splat_tracks: 1000      # [0, 1000000] with all: tracks from the splats added for the adjustment that frees the
+                          # intrinsics, this many corners per photo placed by the splats' depth and aligned on the photos
+                          # (garden through SfM: 0.040 -> 0.017 deg, 0.46 -> 0.17 px); 0 = none
+  splat_tracks_min_kept: 0.7  # [0.0, 1.0] used only where the alignment keeps this share of their observations or more
+                          # (fewer: the kept ones lean towards the current cameras; fox kept 30 %, would have lost)
   final_ba_splat_steps: 300  # [0, 1000000] splat-only steps after it, cameras held, so the splats fit the adjusted cameras
                           # (fox: 23.5 dB; 600 steps 23.7, 1200 23.9, each 300 about a minute on 2 cores)
   lone_pp_from_tracks: 1.0 # [0.0, 10000.0] with poses+focal: a camera one image alone sees (the others sharing theirs) takes its

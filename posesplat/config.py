@@ -265,11 +265,13 @@ class CamerasConfig:
     # rotation 0.081 -> 0.074 deg; fox's 0.00159 -> 0.00144, 0.160 -> 0.161 deg; docs/accuracy.md)
     final_ba_keypoints: Literal["aligned", "input"] = "input"
     # with final_ba all: tracks from the splats added to the model's for the adjustment that frees
-    # the intrinsics (posesplat.splat_tracks: this many corners per photo, placed by the splats'
-    # depth, projected into the other photos and aligned there on the photos). Through SfM, garden
-    # 0.071 -> 0.023 deg, pp 0.63 -> 0.35 px, but fox's pp 1.52 -> 1.82 px, and 3,000 corners lost
-    # garden's gain: not the default (docs/accuracy.md, 2026-12-24). 0 = none
-    splat_tracks: int = _f(0, 0, 1000000)
+    # the intrinsics (posesplat.splat_tracks: this many corners per photo placed by the splats'
+    # depth, projected into the other photos and aligned there on the photos), used where the
+    # alignment keeps splat_tracks_min_kept of their observations or more. Through SfM, garden
+    # 0.040 -> 0.017 deg, 0.46 -> 0.17 px (kept 92 %); fox kept 30 % and would have lost (pp 1.68 ->
+    # 1.53-2.51 px), so it is not used there (docs/accuracy.md, 2026-12-24). 0 = none
+    splat_tracks: int = _f(1000, 0, 1000000)
+    splat_tracks_min_kept: float = _f(0.7, 0.0, 1.0)
     final_ba_splat_steps: int = _f(300, 0, MAX_STEPS)  # splat-only steps after it, cameras held, so the splats fit them
     # with poses+focal: a camera that one image alone sees (the others sharing theirs) takes its
     # principal point from the tracks too where they pin it to this 1-sigma (full-resolution px) or

@@ -38,7 +38,10 @@ class SplatTrackOptions:
     ``quality`` x the photo's strongest); a corner is used where the splats' opacity is at least
     ``min_alpha`` and their depth over its 5x5 neighbourhood varies by less than ``max_depth_range``
     (relative; depth edges give wrong points); it is seen by another photo where it projects at
-    least ``border_px`` inside and that photo's depth there is within ``visibility`` (relative)."""
+    least ``border_px`` inside and that photo's depth there is within ``visibility`` (relative).
+    The tracks are used only where the alignment kept at least ``min_kept`` of their observations:
+    where it rejects more, what it keeps is the part that agrees with the current cameras, a
+    sample biased towards them (fox through SfM kept 30 % and its principal point got worse)."""
 
     corners: int = 1000
     quality: float = 0.01
@@ -47,6 +50,7 @@ class SplatTrackOptions:
     max_depth_range: float = 0.02
     visibility: float = 0.01
     border_px: float = 12.0
+    min_kept: float = 0.7
 
 
 def _lookup(a: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -101,7 +105,8 @@ def splat_tracks(rec: pycolmap.Reconstruction, depth: DepthFn, read_image: Calla
                  options: SplatTrackOptions = SplatTrackOptions(),
                  keypoint_options: KeypointOptions = KeypointOptions()) -> tuple[pycolmap.Reconstruction, dict]:
     """``rec`` with the splats' tracks added (module docstring), and a report: corners used, tracks
-    and observations made, how many the alignment kept. ``depth(image_id)`` gives the splats'
+    and observations made, how many the alignment kept, whether they were ``used`` (else ``rec``
+    comes back as it was). ``depth(image_id)`` gives the splats'
     depth and opacity under ``rec``'s camera of that image; ``read_image(name)`` its photo at full
     resolution (as :func:`refine_keypoints` takes it)."""
     ids = sorted(int(i) for i in rec.reg_image_ids())
@@ -152,7 +157,7 @@ def splat_tracks(rec: pycolmap.Reconstruction, depth: DepthFn, read_image: Calla
         made += [(o, X[q]) for q, o in enumerate(obs) if len(o) >= 3]  # a reference and two to align
     report = {"corners": corners_used, "tracks": len(made), "observations": sum(len(o) for o, _ in made)}
     if not made:
-        return pycolmap.Reconstruction(rec), dict(report, kept_tracks=0, kept_observations=0)
+        return pycolmap.Reconstruction(rec), dict(report, kept_tracks=0, kept_observations=0, used=False)
     # the new tracks alone through the alignment: the model's own keypoints are not moved again here
     alone = pycolmap.Reconstruction(rec)
     alone.delete_all_points2D_and_points3D()
@@ -162,4 +167,5 @@ def splat_tracks(rec: pycolmap.Reconstruction, depth: DepthFn, read_image: Calla
         kept.append(([(int(e.image_id), np.array(aligned.image(e.image_id).points2D[e.point2D_idx].xy))
                       for e in p.track.elements], np.array(p.xyz)))
     report.update(kept_tracks=len(kept), kept_observations=sum(len(o) for o, _ in kept), alignment=ka)
-    return with_added_tracks(rec, kept), report
+    report["used"] = report["kept_observations"] >= options.min_kept * report["observations"]
+    return (with_added_tracks(rec, kept) if report["used"] else pycolmap.Reconstruction(rec)), report

@@ -400,7 +400,8 @@ class FinalAdjustment(Stage):
         if free_pp and c.splat_tracks > 0:
             t0 = time.perf_counter()
             start, rep = splat_tracks(start, self.depth_maps(r, start), r.scene.read_photo,
-                                      SplatTrackOptions(corners=c.splat_tracks), keypoint_options(c))
+                                      SplatTrackOptions(corners=c.splat_tracks, min_kept=c.splat_tracks_min_kept),
+                                      keypoint_options(c))
             r.ba_report["splat_tracks"] = dict(rep, time_s=time.perf_counter() - t0)
         if free_pp:  # every shared camera's principal point too; lone ones follow lone_pp_from_tracks
             fixed_cameras = sorted(set(fixed_cameras) | {cid for k, cid in enumerate(cams.camera_ids)

@@ -52,7 +52,7 @@ def test_projected_corners_are_aligned_where_the_photos_agree():
     start = _turned(rec, 2, 0.3)
     out, report = splat_tracks(start, _plane_depth(start), _reader(), SplatTrackOptions(corners=150, border_px=8),
                                KeypointOptions(max_shift_px=3.0))
-    assert report["tracks"] > 50 and report["kept_tracks"] > 0.8 * report["tracks"]
+    assert report["tracks"] > 50 and report["kept_tracks"] > 0.8 * report["tracks"] and report["used"]
     assert len(out.points3D) == len(start.points3D) + report["kept_tracks"]
     err = _consistency_errors(_new_tracks(start, out), poses)  # against the true cameras
     # the same tracks where the turned camera projects them (no alignment step): a pixel off there
@@ -65,6 +65,17 @@ def test_projected_corners_are_aligned_where_the_photos_agree():
     none, _ = splat_tracks(start, _plane_depth(start), _reader(), SplatTrackOptions(corners=150, border_px=8),
                            KeypointOptions(max_shift_px=1e-9))
     assert len(none.points3D) == len(start.points3D)
+
+
+def test_tracks_the_alignment_mostly_rejects_are_not_used():
+    start = _turned(_SCENE[0], 2, 0.3)  # image 2's projections 1.2 px off: a 0.3 px bound rejects them
+    args = (start, _plane_depth(start), _reader())
+    out, report = splat_tracks(*args, SplatTrackOptions(corners=150, border_px=8), KeypointOptions(max_shift_px=0.3))
+    assert 0 < report["kept_observations"] < 0.7 * report["observations"] and not report["used"]
+    assert len(out.points3D) == len(start.points3D)
+    out, report = splat_tracks(*args, SplatTrackOptions(corners=150, border_px=8, min_kept=0.0),
+                               KeypointOptions(max_shift_px=0.3))
+    assert report["used"] and len(out.points3D) == len(start.points3D) + report["kept_tracks"]
 
 
 def test_no_corner_where_the_photo_is_flat_or_the_splats_are_transparent():
@@ -91,3 +102,27 @@ def test_added_tracks_keep_the_models_own():
     last = out.points3D[max(out.points3D)]
     got = {int(e.image_id): np.array(out.image(e.image_id).points2D[e.point2D_idx].xy) for e in last.track.elements}
     assert set(got) == {iids[0], iids[2]} and np.array_equal(got[iids[0]], [10.5, 20.25])
+
+
+def test_same_bytes_whatever_the_thread_count():
+    import cv2
+    import torch
+
+    start = _turned(_SCENE[0], 2, 0.3)
+    old, old_cv = torch.get_num_threads(), cv2.getNumThreads()
+    outs = []
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            cv2.setNumThreads(n)
+            out, _ = splat_tracks(start, _plane_depth(start), _reader(), SplatTrackOptions(corners=150, border_px=8))
+            outs.append(out)
+    finally:
+        torch.set_num_threads(old)
+        cv2.setNumThreads(old_cv)
+    a, b = outs
+    assert len(a.points3D) == len(b.points3D) > len(start.points3D)
+    for iid in a.reg_image_ids():
+        xa = np.array([p.xy for p in a.image(iid).points2D])
+        xb = np.array([p.xy for p in b.image(iid).points2D])
+        assert xa.tobytes() == xb.tobytes()
