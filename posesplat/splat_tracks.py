@@ -41,7 +41,10 @@ class SplatTrackOptions:
     least ``border_px`` inside and that photo's depth there is within ``visibility`` (relative).
     The tracks are used only where the alignment kept at least ``min_kept`` of their observations:
     where it rejects more, what it keeps is the part that agrees with the current cameras, a
-    sample biased towards them (fox through SfM kept 30 % and its principal point got worse)."""
+    sample biased towards them (fox through SfM kept 30 % and its principal point got worse).
+    Every ``sample_every``-th track is aligned first, and the rest only where those pass (fox's
+    real photos: 345,000 observations). The photos' depth maps are kept for the projections while
+    they fit in ``map_budget_mb`` MiB, the others rendered again."""
 
     corners: int = 1000
     quality: float = 0.01
@@ -51,6 +54,8 @@ class SplatTrackOptions:
     visibility: float = 0.01
     border_px: float = 12.0
     min_kept: float = 0.7
+    sample_every: int = 4
+    map_budget_mb: float = 256.0
 
 
 def _lookup(a: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -113,54 +118,67 @@ def splat_tracks(rec: pycolmap.Reconstruction, depth: DepthFn, read_image: Calla
     V = {i: image_pose(rec, i) for i in ids}
     K = {i: np.asarray(pinhole_intrinsics(rec.camera(rec.image(i).camera_id)), dtype=np.float64) for i in ids}
     cam = {i: rec.camera(rec.image(i).camera_id) for i in ids}
-    maps = {}
+
+    def seen_depth(d: np.ndarray, a: np.ndarray) -> np.ndarray:  # depth where opaque, NaN elsewhere
+        return np.where(np.asarray(a) >= options.min_alpha, np.asarray(d, dtype=np.float32), np.float32(np.nan))
+
+    # each photo's corners and their points; the depth maps kept while they fit the budget
+    points, kept_maps, kept_bytes = [], {}, 0
     for i in ids:
         d, a = depth(i)
         d = np.asarray(d, dtype=np.float32)
         box = np.ones((5, 5), np.uint8)
-        maps[i] = (d, np.asarray(a), cv2.dilate(d, box) - cv2.erode(d, box))
-    made, corners_used = [], 0
-    for i in ids:
+        rng = cv2.dilate(d, box) - cv2.erode(d, box)
+        vis = seen_depth(d, a)
+        if kept_bytes + vis.nbytes <= options.map_budget_mb * 2**20:
+            kept_maps[i], kept_bytes = vis, kept_bytes + vis.nbytes
         c = cv2.goodFeaturesToTrack(_grey(read_image(rec.image(i).name)), options.corners, options.quality,
                                     options.min_distance_px)
         if c is None:
             continue
         xy = c[:, 0, :].astype(np.float64) + 0.5  # OpenCV's pixel indices to COLMAP's centres
         ray = np.asarray(cam[i].cam_from_img(xy), dtype=np.float64).reshape(-1, 2)
-        k = K[i]
-        px = ray * k[:2] + k[2:]  # the same ray in the pinhole depth map
-        d, a, rng = maps[i]
+        px = ray * K[i][:2] + K[i][2:]  # the same ray in the pinhole depth map
         z = _lookup(d, px).astype(np.float64)
-        ok = (_lookup(a, px) >= options.min_alpha) & (z > 0) & (_lookup(rng, px) < options.max_depth_range * z)
+        ok = (_lookup(np.asarray(a), px) >= options.min_alpha) & (z > 0) & (_lookup(rng, px) < options.max_depth_range * z)
         xy, ray, z = xy[ok], ray[ok], z[ok]
-        corners_used += len(xy)
         R, t = V[i][:3, :3], V[i][:3, 3]
         X = (np.concatenate([ray, np.ones((len(ray), 1))], 1) * z[:, None] - t) @ R  # R^T (Xc - t)
-        obs = [[(i, xy[m])] for m in range(len(xy))]
-        for j in ids:
+        points.append((i, xy, X))
+    corners_used = sum(len(xy) for _, xy, _ in points)
+    # every point into every other photo where the splats show it; a map not kept is rendered again
+    obs = {i: [[(i, xy[m])] for m in range(len(xy))] for i, xy, _ in points}
+    for j in ids:
+        vis = kept_maps[j] if j in kept_maps else seen_depth(*depth(j))
+        b, w, h = options.border_px, cam[j].width, cam[j].height
+        for i, _, X in points:
             if j == i or len(X) == 0:
                 continue
             Xj = X @ V[j][:3, :3].T + V[j][:3, 3]
             zj = Xj[:, 2]
             pj = Xj[:, :2] / np.where(zj > 0, zj, 1.0)[:, None] * K[j][:2] + K[j][2:]
-            b = options.border_px
-            w, h = cam[j].width, cam[j].height
             seen = (zj > 0) & (pj[:, 0] > b) & (pj[:, 1] > b) & (pj[:, 0] < w - b) & (pj[:, 1] < h - b)
-            dj, aj, _ = maps[j]
-            seen &= (np.abs(_lookup(dj, pj) - zj) < options.visibility * zj) & (_lookup(aj, pj) >= options.min_alpha)
+            seen &= np.abs(_lookup(vis, pj) - zj) < options.visibility * zj  # NaN (transparent): not seen
             m = np.nonzero(seen)[0]
             if len(m):
                 pix = np.asarray(cam[j].img_from_cam(np.concatenate([Xj[m, :2] / zj[m, None], np.ones((len(m), 1))], 1)),
                                  dtype=np.float64).reshape(-1, 2)
                 for q, p in zip(m, pix):
-                    obs[q].append((j, p))
-        made += [(o, X[q]) for q, o in enumerate(obs) if len(o) >= 3]  # a reference and two to align
+                    obs[i][q].append((j, p))
+    made = [(o, X[q]) for i, _, X in points for q, o in enumerate(obs[i]) if len(o) >= 3]  # a reference and two to align
     report = {"corners": corners_used, "tracks": len(made), "observations": sum(len(o) for o, _ in made)}
     if not made:
         return pycolmap.Reconstruction(rec), dict(report, kept_tracks=0, kept_observations=0, used=False)
     # the new tracks alone through the alignment: the model's own keypoints are not moved again here
     alone = pycolmap.Reconstruction(rec)
     alone.delete_all_points2D_and_points3D()
+    if options.sample_every > 1:
+        sample = made[::options.sample_every]
+        first, _ = refine_keypoints(with_added_tracks(alone, sample), read_image, keypoint_options, keep_unaligned=False)
+        share = first.compute_num_observations() / max(1, sum(len(o) for o, _ in sample))
+        report["sample"] = {"tracks": len(sample), "kept_share": share}
+        if share < options.min_kept:
+            return pycolmap.Reconstruction(rec), dict(report, used=False)
     aligned, ka = refine_keypoints(with_added_tracks(alone, made), read_image, keypoint_options, keep_unaligned=False)
     kept = []
     for _, p in sorted(aligned.points3D.items()):

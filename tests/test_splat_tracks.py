@@ -71,11 +71,34 @@ def test_tracks_the_alignment_mostly_rejects_are_not_used():
     start = _turned(_SCENE[0], 2, 0.3)  # image 2's projections 1.2 px off: a 0.3 px bound rejects them
     args = (start, _plane_depth(start), _reader())
     out, report = splat_tracks(*args, SplatTrackOptions(corners=150, border_px=8), KeypointOptions(max_shift_px=0.3))
-    assert 0 < report["kept_observations"] < 0.7 * report["observations"] and not report["used"]
-    assert len(out.points3D) == len(start.points3D)
+    assert 0 < report["sample"]["kept_share"] < 0.7 and not report["used"]
+    assert len(out.points3D) == len(start.points3D) and "kept_tracks" not in report  # decided on the sample
+    out, report = splat_tracks(*args, SplatTrackOptions(corners=150, border_px=8, sample_every=1),
+                               KeypointOptions(max_shift_px=0.3))
+    assert report["kept_observations"] < 0.7 * report["observations"] and not report["used"]
     out, report = splat_tracks(*args, SplatTrackOptions(corners=150, border_px=8, min_kept=0.0),
                                KeypointOptions(max_shift_px=0.3))
     assert report["used"] and len(out.points3D) == len(start.points3D) + report["kept_tracks"]
+
+
+def test_depth_maps_rendered_again_beyond_the_budget_give_the_same_tracks():
+    start = _turned(_SCENE[0], 2, 0.3)
+    calls = []
+
+    def depth(iid):
+        calls.append(iid)
+        return _plane_depth(start)(iid)
+
+    outs = []
+    for budget in (256.0, 0.0):
+        calls.clear()
+        out, _ = splat_tracks(start, depth, _reader(), SplatTrackOptions(corners=150, border_px=8, map_budget_mb=budget))
+        outs.append((out, len(calls)))
+    (a, n_kept), (b, n_again) = outs
+    assert n_kept == 3 and n_again == 6
+    for iid in a.reg_image_ids():
+        assert np.array([p.xy for p in a.image(iid).points2D]).tobytes() == \
+            np.array([p.xy for p in b.image(iid).points2D]).tobytes()
 
 
 def test_no_corner_where_the_photo_is_flat_or_the_splats_are_transparent():
