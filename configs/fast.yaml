@@ -17,6 +17,7 @@ cameras:
   warmup: 20
   lone_camera_warmup: 40   # the default's 300 is past this run's end
   final_ba_splat_steps: 20 # the default's 300 would outlast the run itself
+  splat_tracks: 0         # splats of 80 coarse steps place no corner well, and it would cost more than the run
 
 optim:
   steps: 80

@@ -201,6 +201,7 @@ class Refiner:
         self.lm_costs: list[tuple[float, float]] = []  # per image: mean Huber loss before, after
         self.ba_report: Optional[dict] = None  # what cameras.final_ba did (stages.FinalAdjustment)
         self.ba_s = self.ba_splats_s = 0.0  # seconds in it and in the splat-only steps after it
+        self.splat_tracks_s = 0.0  # of ba_s, making the splats' tracks (stages.FinalAdjustment)
 
     def _restart_points(self) -> tuple[torch.Tensor, torch.Tensor]:
         """[P,3] points and [P,3] colours a restart seeds from (``splats.restart_points``)."""
@@ -731,7 +732,8 @@ class Refiner:
             "background": [float(v) for v in self.background.detach()],  # the colour behind the splats
             "conditioning_px_per_unit": self.hints,
             "time_s": {"keypoints": self.keypoints_s, "initial_ba": self.initial_ba_s - self.keypoints_s, "train": train_s, "camera_polish": self.polish_s, "camera_lm": self.lm_s,
-                       "final_ba": self.ba_s, "final_ba_splats": self.ba_splats_s,
+                       "final_ba": self.ba_s - self.splat_tracks_s, "splat_tracks": self.splat_tracks_s,
+                       "final_ba_splats": self.ba_splats_s,
                        "communication": self.world.comm_s},  # in the data-parallel collectives
             # the final pose Levenberg-Marquardt (cameras.lm_iterations): mean Huber loss of the
             # photometric residual over the images it moved, before and after (null: it did not run)

@@ -59,7 +59,7 @@ class Report(Mapping):
     background: list = dataclasses.field(default_factory=list)
     conditioning_px_per_unit: dict = dataclasses.field(default_factory=dict)
     #: seconds per phase (keypoints, initial_ba, train, camera_polish, camera_lm, final_ba,
-    #: final_ba_splats, communication, logging, total)
+    #: splat_tracks, final_ba_splats, communication, logging, total)
     time_s: dict = dataclasses.field(default_factory=dict)
     #: the final pose Levenberg-Marquardt: iterations, images moved, mean loss before and after
     pose_lm: dict = dataclasses.field(default_factory=dict)

@@ -402,7 +402,8 @@ class FinalAdjustment(Stage):
             start, rep = splat_tracks(start, self.depth_maps(r, start), r.scene.read_photo,
                                       SplatTrackOptions(corners=c.splat_tracks, min_kept=c.splat_tracks_min_kept),
                                       keypoint_options(c))
-            r.ba_report["splat_tracks"] = dict(rep, time_s=time.perf_counter() - t0)
+            r.ba_report["splat_tracks"] = rep
+            r.splat_tracks_s = time.perf_counter() - t0  # in the report's time_s, with the other timings
         if free_pp:  # every shared camera's principal point too; lone ones follow lone_pp_from_tracks
             fixed_cameras = sorted(set(fixed_cameras) | {cid for k, cid in enumerate(cams.camera_ids)
                                                          if bool(r.lone_cameras[k])})
