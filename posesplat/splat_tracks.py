@@ -108,12 +108,15 @@ def with_added_tracks(rec: pycolmap.Reconstruction, tracks: list[tuple[list[tupl
 
 def splat_tracks(rec: pycolmap.Reconstruction, depth: DepthFn, read_image: Callable[[str], np.ndarray],
                  options: SplatTrackOptions = SplatTrackOptions(),
-                 keypoint_options: KeypointOptions = KeypointOptions()) -> tuple[pycolmap.Reconstruction, dict]:
+                 keypoint_options: KeypointOptions = KeypointOptions(),
+                 check: Callable[[], None] = lambda: None) -> tuple[pycolmap.Reconstruction, dict]:
     """``rec`` with the splats' tracks added (module docstring), and a report: corners used, tracks
     and observations made, how many the alignment kept, whether they were ``used`` (else ``rec``
     comes back as it was). ``depth(image_id)`` gives the splats'
     depth and opacity under ``rec``'s camera of that image; ``read_image(name)`` its photo at full
-    resolution (as :func:`refine_keypoints` takes it)."""
+    resolution (as :func:`refine_keypoints` takes it). ``check()`` is called after each depth map
+    and before each alignment, the same number of times for the same input (a stop request may
+    raise there)."""
     ids = sorted(int(i) for i in rec.reg_image_ids())
     V = {i: image_pose(rec, i) for i in ids}
     K = {i: np.asarray(pinhole_intrinsics(rec.camera(rec.image(i).camera_id)), dtype=np.float64) for i in ids}
@@ -126,6 +129,7 @@ def splat_tracks(rec: pycolmap.Reconstruction, depth: DepthFn, read_image: Calla
     points, kept_maps, kept_bytes = [], {}, 0
     for i in ids:
         d, a = depth(i)
+        check()
         d = np.asarray(d, dtype=np.float32)
         box = np.ones((5, 5), np.uint8)
         rng = cv2.dilate(d, box) - cv2.erode(d, box)
@@ -149,7 +153,11 @@ def splat_tracks(rec: pycolmap.Reconstruction, depth: DepthFn, read_image: Calla
     # every point into every other photo where the splats show it; a map not kept is rendered again
     obs = {i: [[(i, xy[m])] for m in range(len(xy))] for i, xy, _ in points}
     for j in ids:
-        vis = kept_maps[j] if j in kept_maps else seen_depth(*depth(j))
+        if j not in kept_maps:
+            vis = seen_depth(*depth(j))
+            check()
+        else:
+            vis = kept_maps[j]
         b, w, h = options.border_px, cam[j].width, cam[j].height
         for i, _, X in points:
             if j == i or len(X) == 0:
@@ -173,12 +181,14 @@ def splat_tracks(rec: pycolmap.Reconstruction, depth: DepthFn, read_image: Calla
     alone = pycolmap.Reconstruction(rec)
     alone.delete_all_points2D_and_points3D()
     if options.sample_every > 1:
+        check()
         sample = made[::options.sample_every]
         first, _ = refine_keypoints(with_added_tracks(alone, sample), read_image, keypoint_options, keep_unaligned=False)
         share = first.compute_num_observations() / max(1, sum(len(o) for o, _ in sample))
         report["sample"] = {"tracks": len(sample), "kept_share": share}
         if share < options.min_kept:
             return pycolmap.Reconstruction(rec), dict(report, used=False)
+    check()
     aligned, ka = refine_keypoints(with_added_tracks(alone, made), read_image, keypoint_options, keep_unaligned=False)
     kept = []
     for _, p in sorted(aligned.points3D.items()):

@@ -401,7 +401,7 @@ class FinalAdjustment(Stage):
             t0 = time.perf_counter()
             start, rep = splat_tracks(start, self.depth_maps(r, start), r.scene.read_photo,
                                       SplatTrackOptions(corners=c.splat_tracks, min_kept=c.splat_tracks_min_kept),
-                                      keypoint_options(c))
+                                      keypoint_options(c), check=lambda: r.check_stop("in the splats' tracks"))
             r.ba_report["splat_tracks"] = rep
             r.splat_tracks_s = time.perf_counter() - t0  # in the report's time_s, with the other timings
         if free_pp:  # every shared camera's principal point too; lone ones follow lone_pp_from_tracks

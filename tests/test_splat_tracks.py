@@ -149,3 +149,28 @@ def test_same_bytes_whatever_the_thread_count():
         xa = np.array([p.xy for p in a.image(iid).points2D])
         xb = np.array([p.xy for p in b.image(iid).points2D])
         assert xa.tobytes() == xb.tobytes()
+
+
+def test_a_stop_request_is_honoured_between_the_phases():
+    start = _turned(_SCENE[0], 2, 0.3)
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    def check():
+        calls.append(len(calls))
+        if len(calls) == 2:  # after the second depth map
+            raise Stop
+
+    try:
+        splat_tracks(start, _plane_depth(start), _reader(), SplatTrackOptions(corners=150, border_px=8), check=check)
+        raise AssertionError("not stopped")
+    except Stop:
+        pass
+    assert calls == [0, 1]
+    calls.clear()
+    n = []
+    splat_tracks(start, _plane_depth(start), _reader(), SplatTrackOptions(corners=150, border_px=8),
+                 check=lambda: n.append(1))
+    assert len(n) == 3 + 2  # three depth maps, the sample's alignment and the whole's
