@@ -74,16 +74,19 @@ def _grey(img: np.ndarray) -> np.ndarray:
     return img
 
 
+def _track_list(rec: pycolmap.Reconstruction) -> list[tuple[list[tuple[int, np.ndarray]], "pycolmap.Point3D"]]:
+    """rec's tracks in the order of their point ids: each its (image id, keypoint xy [2]) and point."""
+    return [([(int(e.image_id), np.array(rec.image(e.image_id).points2D[e.point2D_idx].xy)) for e in p.track.elements], p)
+            for _, p in sorted(rec.points3D.items())]
+
+
 def with_added_tracks(rec: pycolmap.Reconstruction, tracks: list[tuple[list[tuple[int, np.ndarray]], np.ndarray]]
                       ) -> pycolmap.Reconstruction:
     """A copy of ``rec`` (cameras, poses, its tracks' keypoints and points) with ``tracks`` added:
     each a list of (image id, keypoint xy [2]) and its 3D point [3], after ``rec``'s in the order of
     its point ids (the points numbered afresh). The images keep only their keypoints that belong to
     a track (COLMAP adds keypoints to an image only when it has none)."""
-    old = []
-    for _, p in sorted(rec.points3D.items()):
-        obs = [(int(e.image_id), np.array(rec.image(e.image_id).points2D[e.point2D_idx].xy)) for e in p.track.elements]
-        old.append((obs, np.array(p.xyz), np.asarray(p.color, dtype=np.uint8)))
+    old = [(obs, np.array(p.xyz), np.asarray(p.color, dtype=np.uint8)) for obs, p in _track_list(rec)]
     grey = np.array([128, 128, 128], dtype=np.uint8)
     everything = old + [(obs, np.asarray(X, dtype=np.float64), grey) for obs, X in tracks]
     out = pycolmap.Reconstruction(rec)
@@ -127,15 +130,14 @@ def splat_tracks(rec: pycolmap.Reconstruction, depth: DepthFn, read_image: Calla
 
     # each photo's corners and their points; the depth maps kept while they fit the budget
     points, kept_maps, kept_bytes = [], {}, 0
+    box = np.ones((5, 5), np.uint8)
     for i in ids:
         d, a = depth(i)
         check()
         d = np.asarray(d, dtype=np.float32)
-        box = np.ones((5, 5), np.uint8)
         rng = cv2.dilate(d, box) - cv2.erode(d, box)
-        vis = seen_depth(d, a)
-        if kept_bytes + vis.nbytes <= options.map_budget_mb * 2**20:
-            kept_maps[i], kept_bytes = vis, kept_bytes + vis.nbytes
+        if kept_bytes + d.nbytes <= options.map_budget_mb * 2**20:  # the masked map is d's size
+            kept_maps[i], kept_bytes = seen_depth(d, a), kept_bytes + d.nbytes
         c = cv2.goodFeaturesToTrack(_grey(read_image(rec.image(i).name)), options.corners, options.quality,
                                     options.min_distance_px)
         if c is None:
@@ -190,10 +192,7 @@ def splat_tracks(rec: pycolmap.Reconstruction, depth: DepthFn, read_image: Calla
             return pycolmap.Reconstruction(rec), dict(report, used=False)
     check()
     aligned, ka = refine_keypoints(with_added_tracks(alone, made), read_image, keypoint_options, keep_unaligned=False)
-    kept = []
-    for _, p in sorted(aligned.points3D.items()):
-        kept.append(([(int(e.image_id), np.array(aligned.image(e.image_id).points2D[e.point2D_idx].xy))
-                      for e in p.track.elements], np.array(p.xyz)))
+    kept = [(obs, np.array(p.xyz)) for obs, p in _track_list(aligned)]
     report.update(kept_tracks=len(kept), kept_observations=sum(len(o) for o, _ in kept), alignment=ka)
     report["used"] = report["kept_observations"] >= options.min_kept * report["observations"]
     return (with_added_tracks(rec, kept) if report["used"] else pycolmap.Reconstruction(rec)), report
