@@ -179,7 +179,11 @@ def _main_refine(argv: Sequence[str]) -> int:
             print(f"wrote {out}/ (sparse/0, splats.ply, report.json, config.yaml) in "
                   f"{report['time_s']['total']:.0f} s")
         return 0
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SystemError) as e:
+        # a stop raised by the signal handler inside some C functions (np.fromfile) comes out as
+        # SystemError("... returned a result with an exception set") with the KeyboardInterrupt as cause
+        if isinstance(e, SystemError) and not isinstance(e.__cause__, KeyboardInterrupt):
+            raise
         if os.environ.get("RANK", "0") == "0":
             said = f"after writing {written}/" if written is not None else "no output was written"
             print(f"refine-cameras: interrupted; {said}", file=sys.stderr)

@@ -49,6 +49,27 @@ def test_a_stop_says_whether_the_outputs_were_written(tmp_path, monkeypatch, cap
     assert err == [f"refine-cameras: interrupted; {want}"]
 
 
+@pytest.mark.parametrize("chained", [True, False])
+def test_a_stop_that_a_c_function_turned_into_a_system_error_is_still_one_line(tmp_path, monkeypatch, capsys, chained):
+    """The signal handler's KeyboardInterrupt raised inside np.fromfile comes out as SystemError
+    from it (a --workers CI run printed that traceback); a SystemError of its own is a bug, shown."""
+    from posesplat import cli
+
+    def fake_run(model, images, out, cfg, **kw):
+        if chained:
+            raise SystemError("<built-in function fspath> returned a result with an exception set") from KeyboardInterrupt()
+        raise SystemError("a bug")
+
+    monkeypatch.setattr(cli, "run_refine", fake_run)
+    monkeypatch.setattr(cli, "received_signals", [])
+    if not chained:
+        with pytest.raises(SystemError):
+            cli.main_refine(["--demo", "--out", str(tmp_path / "o")])
+        return
+    assert cli.main_refine(["--demo", "--out", str(tmp_path / "o")]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["refine-cameras: interrupted; no output was written"]
+
+
 @needs(FOX / "sparse" / "0", FOX / "reference_ngp")
 def test_eval_scores_against_a_reference_of_cameras_only(tmp_path, capsys):
     """instant-ngp's poses of the fox capture come without points; eval needs none."""
